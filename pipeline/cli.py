@@ -1,0 +1,183 @@
+"""The `s2` command line.
+
+Every user-caused error (`S2Error`) becomes one line on stderr and exit status 2; `--debug`
+shows the traceback instead. Commands are registered by small modules (`cli_*.py`) so that each
+feature owns its own options; this module owns the shell around them and the HDF5/inspect commands.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import traceback
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline import __version__
+from pipeline.errors import S2Error
+
+Groups = dict[str, Any]  # "top" -> top-level subparsers, "import"/"sample" -> their subparsers
+
+
+def _register_core(groups: Groups) -> None:
+    p = groups["import"].add_parser(
+        "hdf5",
+        help="import a robomimic / RoboCasa HDF5 file into an imported zarr store",
+        description="Import the demos of a robomimic-schema HDF5 file (RoboCasa's included) into "
+        "a schema-v1 'imported' zarr store, demo by demo in numeric order. Images are kept "
+        "as stored (uint8 RGB), low-dim observations and actions become float32.",
+    )
+    p.add_argument("src", type=Path, help="the .hdf5 file")
+    p.add_argument("out", type=Path, help="the output store, e.g. data/imported/NAME.zarr")
+    p.add_argument("--camera", action="append", metavar="KEY",
+                   help="obs key of a camera to import (repeatable; default: every obs/*_image)")
+    p.add_argument("--lowdim", action="append", metavar="KEY",
+                   help="obs key of a low-dim observation (repeatable; default: every other obs key)")
+    p.add_argument("--filter-key", metavar="K", help="import only the demos of mask/K")
+    p.add_argument("--force", action="store_true", help="replace OUT if it exists")
+    p.set_defaults(func=_cmd_import_hdf5)
+
+    p = groups["top"].add_parser(
+        "inspect", help="describe a store: kind, episodes, arrays, provenance",
+        description="Print a store's kind, schema version, episodes and frames, each array's "
+        "shape, dtype, chunks and shards, and the provenance attributes.",
+    )
+    p.add_argument("store", type=Path)
+    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    p.set_defaults(func=_cmd_inspect)
+
+    p = groups["sample"].add_parser(
+        "hdf5", help="write a small synthetic RoboCasa-layout HDF5 file (bowl-to-bowl scooping)",
+        description="Write a synthetic RoboCasa-layout file: three 128x128 cameras, 12-D actions, "
+        "a language instruction per demo, a spoon scooping granules between two bowls. The "
+        "instances differ only in appearance (light rice, dark cereal). For demos and tests.",
+    )
+    p.add_argument("out", type=Path)
+    p.add_argument("--instance", choices=["rice", "cereal"], default="rice")
+    p.add_argument("--demos", type=int, default=6, help="number of demos (default 6)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--frames", type=int, default=None,
+                   help="steps per demo (default: drawn between 40 and 60)")
+    p.add_argument("--compress", action="store_true", help="gzip the obs datasets")
+    p.add_argument("--force", action="store_true", help="replace OUT if it exists")
+    p.set_defaults(func=_cmd_sample_hdf5)
+
+
+def _cmd_import_hdf5(args: argparse.Namespace) -> int:
+    from pipeline.sources.hdf5 import import_hdf5
+
+    import_hdf5(args.src, args.out, cameras=args.camera, lowdim=args.lowdim,
+                filter_key=args.filter_key, force=args.force, progress=True)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _cmd_sample_hdf5(args: argparse.Namespace) -> int:
+    from pipeline.sources.hdf5 import write_sample_hdf5
+
+    write_sample_hdf5(args.out, instance=args.instance, demos=args.demos, seed=args.seed,
+                      frames=args.frames, compress=args.compress, force=args.force)
+    print(f"wrote {args.out} (synthetic {args.instance} scooping, {args.demos} demos)")
+    return 0
+
+
+def describe(path: Path) -> dict[str, Any]:
+    """What `s2 inspect` shows, as JSON-able data."""
+    from pipeline.store import Store
+
+    store = Store(path)
+    arrays = {}
+    for name, arr in store.iter_arrays():
+        arrays[name] = {
+            "shape": list(arr.shape), "dtype": str(arr.dtype), "chunks": list(arr.chunks),
+            "shards": list(arr.shards) if arr.shards else None,
+        }
+    lengths = np.diff(np.concatenate([[0], store.episode_ends]))
+    return {
+        "path": str(path), "kind": store.kind, "schema_version": store.attrs.get("schema_version"),
+        "episodes": store.n_episodes, "frames": store.n_frames,
+        "episode_length": {"min": int(lengths.min()), "max": int(lengths.max())}
+        if len(lengths) else None,
+        "filter_keys": {k: len(v) for k, v in store.filter_keys().items()},
+        "arrays": arrays,
+        "attributes": store.attrs,
+    }
+
+
+def _cmd_inspect(args: argparse.Namespace) -> int:
+    info = describe(args.store)
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return 0
+    print(f"{info['path']}: {info['kind']} store, schema v{info['schema_version']}, "
+          f"{info['episodes']} episodes, {info['frames']} frames")
+    if info["episode_length"]:
+        print(f"  episode length: {info['episode_length']['min']}..{info['episode_length']['max']}")
+    for key, n in info["filter_keys"].items():
+        print(f"  filter key {key}: {n} episodes")
+    width = max((len(n) for n in info["arrays"]), default=0)
+    for name, a in info["arrays"].items():
+        shards = f" shards {tuple(a['shards'])}" if a["shards"] else ""
+        print(f"  {name:<{width}}  {str(tuple(a['shape'])):<22} {a['dtype']:<8} "
+              f"chunks {tuple(a['chunks'])}{shards}")
+    print("  attributes:")
+    for key, value in info["attributes"].items():
+        print(f"    {key}: {json.dumps(value)}")
+    return 0
+
+
+def _registrars() -> list[Callable[[Groups], None]]:
+    regs: list[Callable[[Groups], None]] = [_register_core]
+    for module in ("pipeline.cli_bags", "pipeline.cli_models"):
+        try:
+            mod = __import__(module, fromlist=["register"])
+        except ModuleNotFoundError as exc:
+            if exc.name != module:
+                raise
+            continue
+        regs.append(mod.register)
+    return regs
+
+
+def build_parser() -> argparse.ArgumentParser:
+    top = argparse.ArgumentParser(
+        prog="s2",
+        description="s2-pipeline: import robot demonstrations, compute spatial-semantic features "
+        "and build versioned zarr datasets for S²-Diffusion policies.",
+    )
+    top.add_argument("--version", action="version", version=f"s2-pipeline {__version__}")
+    top.add_argument("--debug", action="store_true", help="show tracebacks for errors")
+    sub = top.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    groups: Groups = {"top": sub}
+    for name, helptext in [("import", "import recordings into an imported zarr store"),
+                           ("sample", "write small synthetic recordings for demos and tests")]:
+        p = sub.add_parser(name, help=helptext, description=helptext)
+        groups[name] = p.add_subparsers(dest="kind", required=True, metavar="KIND")
+    for register in _registrars():
+        register(groups)
+    return top
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s: %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except S2Error as exc:
+        if args.debug:
+            traceback.print_exc()
+        print(f"s2: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("s2: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,261 @@
+"""params.yaml: the only reader of it.
+
+Each section is one frozen dataclass. `load_params` validates the whole file up front, so a
+misspelt key, a wrong type or a missing required key fails before any stage does work, with the
+key's dotted path in the message. DVC tracks the same keys granularly (see dvc.yaml), so a stage
+reads only its own section.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Union
+
+import yaml
+
+from pipeline.errors import ConfigError
+
+NAME_RE = re.compile(r"[a-z0-9][a-z0-9_-]*")
+
+
+def check_name(name: str, what: str) -> str:
+    """Names become paths (data/imported/<name>.zarr): keep them to a safe alphabet."""
+    if not isinstance(name, str) or not NAME_RE.fullmatch(name):
+        raise ConfigError(
+            f"{what} name {name!r} is not allowed: use lower-case letters, digits, '_' and '-', "
+            "starting with a letter or digit"
+        )
+    return name
+
+
+@dataclass(frozen=True)
+class ModelRef:
+    """A model: a Hugging Face id (with revision) or a local directory."""
+
+    id: str
+    revision: str = "main"
+
+
+@dataclass(frozen=True)
+class ModelsConfig:
+    detector: ModelRef = ModelRef("IDEA-Research/grounding-dino-tiny")
+    segmenter: ModelRef = ModelRef("facebook/sam2.1-hiera-tiny")
+    depth: ModelRef = ModelRef("depth-anything/Depth-Anything-V2-Small-hf")
+
+
+@dataclass(frozen=True)
+class Hdf5SourceConfig:
+    """A robomimic / RoboCasa HDF5 file."""
+
+    kind: Literal["hdf5"]
+    path: str
+    cameras: list[str] | None = None  # None: every obs/*_image key
+    lowdim: list[str] | None = None  # None: every other obs/* key
+    filter_key: str | None = None  # import only this mask/<key> subset
+
+
+@dataclass(frozen=True)
+class BagSourceConfig:
+    """A folder of ROS1 / ROS2 bags, one bag per episode, resampled to a fixed rate."""
+
+    kind: Literal["bags"]
+    path: str
+    fps: float
+    image_topic: str
+    state_topic: str | None = None
+    action_topic: str | None = None
+    state_field: str | None = None  # e.g. position, velocity, linear+angular; None: by type
+    action_field: str | None = None
+    joint_names: list[str] | None = None  # JointState order; None: as in the first message
+    size: str | None = None  # output image size "HxW"; None: as recorded
+    clock: Literal["header", "log"] = "header"
+    tolerance: float = 0.5  # seconds a stream may be stale at a grid time
+    on_gap: Literal["drop", "fail"] = "drop"
+    on_bad_stamp: Literal["log", "fail"] = "log"
+
+
+SourceConfig = Union[Hdf5SourceConfig, BagSourceConfig]
+
+
+@dataclass(frozen=True)
+class DepthConfig:
+    normalize: Literal["frame", "episode"] = "frame"
+    batch_size: int = 8
+    device: str = "auto"
+
+
+@dataclass(frozen=True)
+class SegmentConfig:
+    box_threshold: float = 0.35
+    text_threshold: float = 0.25
+    fuse: Literal["max"] = "max"
+    fuse_mode: Literal["binary", "prob"] = "binary"
+    per_class: bool = False
+    max_detections: int = 16
+    batch_size: int = 8
+    device: str = "auto"
+
+
+@dataclass(frozen=True)
+class VariantConfig:
+    """A source seen through a prompt."""
+
+    source: str
+    prompt: str
+
+
+@dataclass(frozen=True)
+class RayConfig:
+    address: str | None = None
+    num_gpus_per_actor: float = 0
+    actors: int = 1
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    variant: str
+    obs: list[str] = field(default_factory=lambda: ["mask", "depth"])
+    eval_on: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class Params:
+    sources: dict[str, SourceConfig] = field(default_factory=dict)
+    models: ModelsConfig = ModelsConfig()
+    depth: DepthConfig = DepthConfig()
+    segment: SegmentConfig = SegmentConfig()
+    variants: dict[str, VariantConfig] = field(default_factory=dict)
+    ray: RayConfig = RayConfig()
+    experiments: dict[str, ExperimentConfig] = field(default_factory=dict)
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+def _convert(tp: Any, value: Any, where: str) -> Any:
+    """Check `value` against the annotation `tp` and build dataclasses; raise naming `where`."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        options = [a for a in args if a is not type(None)]
+        kinds = [a for a in options if dataclasses.is_dataclass(a) and "kind" in _hints(a)]
+        if kinds:
+            return _convert_tagged(kinds, value, where)
+        errors = []
+        for option in options:
+            try:
+                return _convert(option, value, where)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError(errors[0])
+    if origin is Literal:
+        if value not in args:
+            allowed = ", ".join(repr(a) for a in args)
+            raise ConfigError(f"params: {where} is {value!r}; allowed: {allowed}")
+        return value
+    if origin is list:
+        if not isinstance(value, list):
+            raise ConfigError(f"params: {where} must be a list, got {value!r}")
+        return [_convert(args[0], v, f"{where}[{i}]") for i, v in enumerate(value)]
+    if origin is dict:
+        if value is None:
+            return {}
+        if not isinstance(value, dict):
+            raise ConfigError(f"params: {where} must be a mapping, got {value!r}")
+        return {check_name(k, where): _convert(args[1], v, f"{where}.{k}") for k, v in value.items()}
+    if dataclasses.is_dataclass(tp):
+        return _build(tp, value, where)
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"params: {where} must be a number, got {value!r}")
+        return float(value)
+    if tp is int or tp is bool or tp is str:
+        if type(value) is not tp:
+            raise ConfigError(f"params: {where} must be {_type_name(tp)}, got {value!r}")
+        return value
+    raise TypeError(f"unsupported annotation {tp!r} at {where}")  # a bug here, not user input
+
+
+def _hints(cls: Any) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _convert_tagged(options: list[Any], value: Any, where: str) -> Any:
+    if not isinstance(value, dict) or "kind" not in value:
+        raise ConfigError(f"params: {where} needs a 'kind' key")
+    for option in options:
+        if value["kind"] in typing.get_args(_hints(option)["kind"]):
+            return _build(option, value, where)
+    allowed = ", ".join(repr(typing.get_args(_hints(o)["kind"])[0]) for o in options)
+    raise ConfigError(f"params: {where}.kind is {value['kind']!r}; allowed: {allowed}")
+
+
+def _build(cls: Any, value: Any, where: str) -> Any:
+    if value is None:
+        value = {}
+    if not isinstance(value, dict):
+        raise ConfigError(f"params: {where} must be a mapping, got {value!r}")
+    hints = _hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(value) - set(fields))
+    if unknown:
+        known = ", ".join(fields)
+        raise ConfigError(
+            f"params: unknown key {where + '.' if where else ''}{unknown[0]} (known keys: {known})"
+        )
+    kwargs = {}
+    for name, f in fields.items():
+        path = f"{where}.{name}" if where else name
+        if name in value:
+            kwargs[name] = _convert(hints[name], value[name], path)
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ConfigError(f"params: missing required key {path}")
+    return cls(**kwargs)
+
+
+def parse_params(data: Any, origin: str = "params.yaml") -> Params:
+    """Validate a parsed params mapping and check the cross-references between sections."""
+    try:
+        params: Params = _build(Params, data, "")
+    except ConfigError as exc:
+        raise ConfigError(f"{origin}: {exc}") from None
+    for name, variant in params.variants.items():
+        if variant.source not in params.sources:
+            raise ConfigError(
+                f"{origin}: variants.{name}.source is {variant.source!r}, which is not in sources "
+                f"({', '.join(params.sources) or 'none defined'})"
+            )
+    for name, exp in params.experiments.items():
+        for ref, key in [(exp.variant, "variant"), *((v, "eval_on") for v in exp.eval_on)]:
+            if ref not in params.variants:
+                raise ConfigError(
+                    f"{origin}: experiments.{name}.{key} names {ref!r}, which is not in variants"
+                )
+    return params
+
+
+def load_params(path: str | Path = "params.yaml") -> Params:
+    """Read and validate params.yaml."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: not found; run from the repository root") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}".replace("\n", " ")) from None
+    return parse_params(data, str(path))
+
+
+def to_dict(obj: Any) -> Any:
+    """A section as plain JSON-able data, for recording in a store's attributes."""
+    return dataclasses.asdict(obj)

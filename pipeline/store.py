@@ -1,0 +1,298 @@
+"""Writing and reading schema-v1 zarr stores.
+
+`StoreWriter` streams frames episode by episode into a temporary sibling of the output and
+renames it into place on `commit()`, so a killed writer never leaves a store that looks complete.
+Frames are buffered until a shard is full and each shard file is encoded and written once, whole,
+by a background thread (zarr-python spends ~0.5 ms per chunk, which one-frame chunks cannot
+afford); the bytes follow the zarr v3 `sharding_indexed` spec exactly, and every read goes
+through zarr itself. `Store` opens a store and refuses kinds and versions it does not know.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import shutil
+import struct
+import threading
+import uuid
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import google_crc32c
+import numcodecs
+import numpy as np
+import zarr
+from zarr.codecs import BloscCodec
+
+from pipeline import __version__, schema
+from pipeline.errors import StoreError
+
+_EMPTY = np.uint64(2**64 - 1)
+_CNAME, _CLEVEL = "lz4", 5
+
+
+def _blosc(dtype: np.dtype) -> tuple[BloscCodec, numcodecs.Blosc]:
+    """The same Blosc configuration as zarr metadata and as the encoder that writes the bytes."""
+    shuffle = "bitshuffle" if dtype.itemsize == 1 else "shuffle"
+    meta = BloscCodec(cname=_CNAME, clevel=_CLEVEL, shuffle=shuffle, typesize=dtype.itemsize)
+    code = numcodecs.Blosc.BITSHUFFLE if shuffle == "bitshuffle" else numcodecs.Blosc.SHUFFLE
+    return meta, numcodecs.Blosc(cname=_CNAME, clevel=_CLEVEL, shuffle=code, blocksize=0)
+
+
+def encode_shard(rows: np.ndarray, chunk_rows: int, shard_rows: int, codec: numcodecs.Blosc) -> bytes:
+    """Encode `rows` (at most one shard) as a zarr v3 sharding_indexed shard, index at the end."""
+    n_chunks = shard_rows // chunk_rows
+    index = np.full((n_chunks, 2), _EMPTY, dtype="<u8")
+    parts: list[bytes] = []
+    offset = 0
+    for i, start in enumerate(range(0, len(rows), chunk_rows)):
+        chunk = rows[start : start + chunk_rows]
+        if len(chunk) < chunk_rows:  # the array's last chunk is stored at full size, padded
+            pad = np.zeros((chunk_rows - len(chunk), *rows.shape[1:]), dtype=rows.dtype)
+            chunk = np.concatenate([chunk, pad])
+        data = codec.encode(np.ascontiguousarray(chunk))
+        parts.append(data)
+        index[i] = (offset, len(data))
+        offset += len(data)
+    index_bytes = index.tobytes()
+    parts.append(index_bytes)
+    parts.append(struct.pack("<I", google_crc32c.value(index_bytes)))
+    return b"".join(parts)
+
+
+class _ArrayWriter:
+    """One per-frame array: buffers rows and hands full shards to the shard-writing thread."""
+
+    def __init__(self, root: Path, name: str, row_shape: tuple[int, ...], dtype: np.dtype,
+                 sink: queue.Queue[tuple[Path, bytes] | None], group: zarr.Group) -> None:
+        self.name = name
+        self.row_shape = row_shape
+        self.dtype = np.dtype(dtype).newbyteorder("<")
+        self.layout = schema.layout_for(row_shape, self.dtype)
+        meta_codec, self.codec = _blosc(self.dtype)
+        self.array = group.create_array(
+            name, shape=(0, *row_shape), dtype=self.dtype,
+            chunks=(self.layout.chunk_rows, *row_shape),
+            shards=(self.layout.shard_rows, *row_shape),
+            compressors=meta_codec, fill_value=0,
+        )
+        self.dir = root / name / "c"
+        self.sink = sink
+        self.buffer = np.empty((self.layout.shard_rows, *row_shape), dtype=self.dtype)
+        self.filled = 0
+        self.shards_written = 0
+        self.rows = 0
+
+    def append(self, rows: np.ndarray) -> None:
+        if rows.shape[1:] != self.row_shape:
+            raise StoreError(
+                f"array {self.name}: rows of shape {rows.shape[1:]} do not match {self.row_shape}"
+            )
+        done = 0
+        while done < len(rows):
+            take = min(len(rows) - done, self.layout.shard_rows - self.filled)
+            self.buffer[self.filled : self.filled + take] = rows[done : done + take]
+            self.filled += take
+            done += take
+            if self.filled == self.layout.shard_rows:
+                self._flush()
+        self.rows += len(rows)
+
+    def _flush(self) -> None:
+        if self.filled == 0:
+            return
+        data = encode_shard(self.buffer[: self.filled], self.layout.chunk_rows,
+                            self.layout.shard_rows, self.codec)
+        key = self.dir / str(self.shards_written) / "/".join("0" * len(self.row_shape))
+        self.sink.put((key, data))
+        self.shards_written += 1
+        self.filled = 0
+
+    def finish(self) -> None:
+        self._flush()
+        self.array.resize((self.rows, *self.row_shape))
+
+
+class StoreWriter:
+    """Write one store of a kind; use as a context manager and call `commit` at the end."""
+
+    def __init__(self, path: str | Path, kind: str, *, force: bool = False) -> None:
+        if kind not in schema.KINDS:
+            raise ValueError(f"unknown store kind {kind!r}")
+        self.path = Path(path)
+        self.kind = kind
+        if self.path.exists() and not force:
+            raise StoreError(f"{self.path}: already exists; pass --force to replace it")
+        if not self.path.parent.is_dir():
+            raise StoreError(f"{self.path.parent}: output folder does not exist")
+        for stale in self.path.parent.glob(f".{self.path.name}.partial-*"):
+            shutil.rmtree(stale, ignore_errors=True)  # left by a killed run
+        self.tmp = self.path.parent / f".{self.path.name}.partial-{uuid.uuid4().hex[:8]}"
+        self.group = zarr.open_group(self.tmp, mode="w-", zarr_format=3)
+        self.arrays: dict[str, _ArrayWriter] = {}
+        self.episode_ends: list[int] = []
+        self._meta: dict[str, np.ndarray] = {}
+        self._queue: queue.Queue[tuple[Path, bytes] | None] = queue.Queue(maxsize=4)
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._write_shards, daemon=True)
+        self._thread.start()
+
+    def _write_shards(self) -> None:
+        while (item := self._queue.get()) is not None:
+            if self._error is not None:
+                continue
+            key, data = item
+            try:
+                key.parent.mkdir(parents=True, exist_ok=True)
+                key.write_bytes(data)
+            except BaseException as exc:  # surfaced by the next append or commit
+                self._error = exc
+
+    def _check(self) -> None:
+        if self._error is not None:
+            raise StoreError(f"{self.path}: writing failed: {self._error}") from self._error
+
+    def add_array(self, name: str, row_shape: Sequence[int], dtype: Any) -> None:
+        """Declare a per-frame array `data/<name>` with rows of `row_shape`."""
+        key = f"{schema.DATA}/{name}"
+        self.arrays[key] = _ArrayWriter(self.tmp, key, tuple(row_shape), np.dtype(dtype),
+                                        self._queue, self.group)
+
+    def append(self, name: str, rows: np.ndarray) -> None:
+        self._check()
+        self.arrays[f"{schema.DATA}/{name}"].append(rows)
+
+    def end_episode(self) -> None:
+        """Close the current episode; every array must have the same number of rows."""
+        counts = {k: a.rows for k, a in self.arrays.items()}
+        if len(set(counts.values())) > 1:
+            raise StoreError(f"{self.path}: arrays differ in length at episode end: {counts}")
+        total = next(iter(counts.values()), 0)
+        if self.episode_ends and total == self.episode_ends[-1]:
+            raise StoreError(f"{self.path}: episode {len(self.episode_ends)} has no frames")
+        self.episode_ends.append(total)
+
+    def set_meta(self, name: str, values: np.ndarray) -> None:
+        """An episode-level array under meta/ (names, instructions, filter subsets)."""
+        self._meta[name] = values
+
+    def commit(self, attrs: dict[str, Any]) -> Path:
+        """Flush every shard, write meta and attributes, and rename the store into place."""
+        for a in self.arrays.values():
+            a.finish()
+        self._queue.put(None)
+        self._thread.join()
+        self._check()
+        ends = np.asarray(self.episode_ends, dtype=np.int64)
+        self.group.create_array(schema.EPISODE_ENDS, data=ends, chunks=(max(1, len(ends)),))
+        for name, values in self._meta.items():
+            if values.dtype.kind in "US":
+                arr = self.group.create_array(name, shape=values.shape, dtype=str,
+                                              chunks=(max(1, len(values)),))
+                if len(values):
+                    arr[:] = values
+            else:
+                self.group.create_array(name, data=values, chunks=(max(1, len(values)),))
+        full = {
+            schema.ATTR_SCHEMA: self.kind,
+            schema.ATTR_VERSION: schema.SCHEMA_VERSION,
+            schema.ATTR_PRODUCER: {"name": "s2-pipeline", "version": __version__},
+            **attrs,
+        }
+        json.dumps(full)  # attributes are JSON; fail here rather than half-way through zarr
+        self.group.attrs.update(full)
+        old = None
+        if self.path.exists():
+            old = self.path.parent / f".{self.path.name}.old-{uuid.uuid4().hex[:8]}"
+            os.rename(self.path, old)
+        os.rename(self.tmp, self.path)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+        return self.path
+
+    def abort(self) -> None:
+        self._queue.put(None)
+        self._thread.join()
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def __enter__(self) -> StoreWriter:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        if self.tmp.exists():  # not committed: an error, or the caller gave up
+            self.abort()
+
+
+class Store:
+    """A schema-v1 store opened for reading."""
+
+    def __init__(self, path: str | Path, kind: str | None = None) -> None:
+        self.path = Path(path)
+        if not (self.path / "zarr.json").is_file():
+            raise StoreError(f"{self.path}: not a zarr store (no zarr.json)")
+        try:
+            self.group = zarr.open_group(self.path, mode="r")
+        except Exception as exc:  # zarr raises many types for a damaged store
+            raise StoreError(f"{self.path}: cannot open as zarr v3: {exc}") from None
+        self.attrs: dict[str, Any] = dict(self.group.attrs)
+        found = self.attrs.get(schema.ATTR_SCHEMA)
+        why = schema.check_kind(found, self.attrs.get(schema.ATTR_VERSION))
+        if why:
+            raise StoreError(f"{self.path}: cannot read a store of {why}")
+        if kind is not None and found != kind:
+            raise StoreError(f"{self.path}: is a {found!r} store; expected a {kind!r} store")
+        self.kind: str = found
+        missing = [n for n in (schema.EPISODE_ENDS, *schema.REQUIRED_ARRAYS[found])
+                   if n not in self.group]
+        if missing:
+            raise StoreError(f"{self.path}: {found} store lacks {', '.join(missing)}")
+        self.episode_ends: np.ndarray = np.asarray(self.group[schema.EPISODE_ENDS][:])
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.episode_ends)
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.episode_ends[-1]) if len(self.episode_ends) else 0
+
+    def array(self, name: str) -> zarr.Array:
+        """An array by its full name (`data/action`) or its name under data/ (`action`)."""
+        key = name if "/" in name else f"{schema.DATA}/{name}"
+        node = self.group.get(key)
+        if not isinstance(node, zarr.Array):
+            raise StoreError(f"{self.path}: no array {key}; it has {', '.join(self.data_keys())}")
+        return node
+
+    def data_keys(self) -> list[str]:
+        data = self.group.get(schema.DATA)
+        return sorted(data.array_keys()) if isinstance(data, zarr.Group) else []
+
+    def meta_strings(self, name: str) -> list[str]:
+        if name not in self.group:
+            return [""] * self.n_episodes
+        return [str(s) for s in self.group[name][:]]
+
+    @property
+    def episode_names(self) -> list[str]:
+        return self.meta_strings(schema.EPISODE_NAME)
+
+    def filter_keys(self) -> dict[str, list[int]]:
+        node = self.group.get(schema.FILTER_PREFIX.rstrip("/"))
+        if not isinstance(node, zarr.Group):
+            return {}
+        return {k: [int(i) for i in node[k][:]] for k in sorted(node.array_keys())}
+
+    def episode_slice(self, i: int) -> slice:
+        start = int(self.episode_ends[i - 1]) if i > 0 else 0
+        return slice(start, int(self.episode_ends[i]))
+
+    def iter_arrays(self) -> Iterator[tuple[str, zarr.Array]]:
+        for name, node in sorted(self.group.members(max_depth=None)):
+            if isinstance(node, zarr.Array):
+                yield name, node
