@@ -34,16 +34,25 @@ def _register_core(groups: Groups) -> None:
     )
     p.add_argument("src", type=Path, help="the .hdf5 file")
     p.add_argument("out", type=Path, help="the output store, e.g. data/imported/NAME.zarr")
-    p.add_argument("--camera", action="append", metavar="KEY",
-                   help="obs key of a camera to import (repeatable; default: every obs/*_image)")
-    p.add_argument("--lowdim", action="append", metavar="KEY",
-                   help="obs key of a low-dim observation (repeatable; default: every other obs key)")
+    p.add_argument(
+        "--camera",
+        action="append",
+        metavar="KEY",
+        help="obs key of a camera to import (repeatable; default: every obs/*_image)",
+    )
+    p.add_argument(
+        "--lowdim",
+        action="append",
+        metavar="KEY",
+        help="obs key of a low-dim observation (repeatable; default: every other obs key)",
+    )
     p.add_argument("--filter-key", metavar="K", help="import only the demos of mask/K")
     p.add_argument("--force", action="store_true", help="replace OUT if it exists")
     p.set_defaults(func=_cmd_import_hdf5)
 
     p = groups["top"].add_parser(
-        "inspect", help="describe a store: kind, episodes, arrays, provenance",
+        "inspect",
+        help="describe a store: kind, episodes, arrays, provenance",
         description="Print a store's kind, schema version, episodes and frames, each array's "
         "shape, dtype, chunks and shards, and the provenance attributes.",
     )
@@ -52,7 +61,8 @@ def _register_core(groups: Groups) -> None:
     p.set_defaults(func=_cmd_inspect)
 
     p = groups["sample"].add_parser(
-        "hdf5", help="write a small synthetic RoboCasa-layout HDF5 file (bowl-to-bowl scooping)",
+        "hdf5",
+        help="write a small synthetic RoboCasa-layout HDF5 file (bowl-to-bowl scooping)",
         description="Write a synthetic RoboCasa-layout file: three 128x128 cameras, 12-D actions, "
         "a language instruction per demo, a spoon scooping granules between two bowls. The "
         "instances differ only in appearance (light rice, dark cereal). For demos and tests.",
@@ -61,8 +71,9 @@ def _register_core(groups: Groups) -> None:
     p.add_argument("--instance", choices=["rice", "cereal"], default="rice")
     p.add_argument("--demos", type=int, default=6, help="number of demos (default 6)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--frames", type=int, default=None,
-                   help="steps per demo (default: drawn between 40 and 60)")
+    p.add_argument(
+        "--frames", type=int, default=None, help="steps per demo (default: drawn between 40 and 60)"
+    )
     p.add_argument("--compress", action="store_true", help="gzip the obs datasets")
     p.add_argument("--force", action="store_true", help="replace OUT if it exists")
     p.set_defaults(func=_cmd_sample_hdf5)
@@ -71,8 +82,15 @@ def _register_core(groups: Groups) -> None:
 def _cmd_import_hdf5(args: argparse.Namespace) -> int:
     from pipeline.sources.hdf5 import import_hdf5
 
-    import_hdf5(args.src, args.out, cameras=args.camera, lowdim=args.lowdim,
-                filter_key=args.filter_key, force=args.force, progress=True)
+    import_hdf5(
+        args.src,
+        args.out,
+        cameras=args.camera,
+        lowdim=args.lowdim,
+        filter_key=args.filter_key,
+        force=args.force,
+        progress=True,
+    )
     print(f"wrote {args.out}")
     return 0
 
@@ -80,8 +98,15 @@ def _cmd_import_hdf5(args: argparse.Namespace) -> int:
 def _cmd_sample_hdf5(args: argparse.Namespace) -> int:
     from pipeline.sources.hdf5 import write_sample_hdf5
 
-    write_sample_hdf5(args.out, instance=args.instance, demos=args.demos, seed=args.seed,
-                      frames=args.frames, compress=args.compress, force=args.force)
+    write_sample_hdf5(
+        args.out,
+        instance=args.instance,
+        demos=args.demos,
+        seed=args.seed,
+        frames=args.frames,
+        compress=args.compress,
+        force=args.force,
+    )
     print(f"wrote {args.out} (synthetic {args.instance} scooping, {args.demos} demos)")
     return 0
 
@@ -94,15 +119,21 @@ def describe(path: Path) -> dict[str, Any]:
     arrays = {}
     for name, arr in store.iter_arrays():
         arrays[name] = {
-            "shape": list(arr.shape), "dtype": str(arr.dtype), "chunks": list(arr.chunks),
+            "shape": list(arr.shape),
+            "dtype": str(arr.dtype),
+            "chunks": list(arr.chunks),
             "shards": list(arr.shards) if arr.shards else None,
         }
     lengths = np.diff(np.concatenate([[0], store.episode_ends]))
     return {
-        "path": str(path), "kind": store.kind, "schema_version": store.attrs.get("schema_version"),
-        "episodes": store.n_episodes, "frames": store.n_frames,
+        "path": str(path),
+        "kind": store.kind,
+        "schema_version": store.attrs.get("schema_version"),
+        "episodes": store.n_episodes,
+        "frames": store.n_frames,
         "episode_length": {"min": int(lengths.min()), "max": int(lengths.max())}
-        if len(lengths) else None,
+        if len(lengths)
+        else None,
         "filter_keys": {k: len(v) for k, v in store.filter_keys().items()},
         "arrays": arrays,
         "attributes": store.attrs,
@@ -114,8 +145,10 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(info, indent=2))
         return 0
-    print(f"{info['path']}: {info['kind']} store, schema v{info['schema_version']}, "
-          f"{info['episodes']} episodes, {info['frames']} frames")
+    print(
+        f"{info['path']}: {info['kind']} store, schema v{info['schema_version']}, "
+        f"{info['episodes']} episodes, {info['frames']} frames"
+    )
     if info["episode_length"]:
         print(f"  episode length: {info['episode_length']['min']}..{info['episode_length']['max']}")
     for key, n in info["filter_keys"].items():
@@ -123,8 +156,10 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
     width = max((len(n) for n in info["arrays"]), default=0)
     for name, a in info["arrays"].items():
         shards = f" shards {tuple(a['shards'])}" if a["shards"] else ""
-        print(f"  {name:<{width}}  {str(tuple(a['shape'])):<22} {a['dtype']:<8} "
-              f"chunks {tuple(a['chunks'])}{shards}")
+        print(
+            f"  {name:<{width}}  {tuple(a['shape'])!s:<22} {a['dtype']:<8} "
+            f"chunks {tuple(a['chunks'])}{shards}"
+        )
     print("  attributes:")
     for key, value in info["attributes"].items():
         print(f"    {key}: {json.dumps(value)}")
@@ -154,8 +189,10 @@ def build_parser() -> argparse.ArgumentParser:
     top.add_argument("--debug", action="store_true", help="show tracebacks for errors")
     sub = top.add_subparsers(dest="command", required=True, metavar="COMMAND")
     groups: Groups = {"top": sub}
-    for name, helptext in [("import", "import recordings into an imported zarr store"),
-                           ("sample", "write small synthetic recordings for demos and tests")]:
+    for name, helptext in [
+        ("import", "import recordings into an imported zarr store"),
+        ("sample", "write small synthetic recordings for demos and tests"),
+    ]:
         p = sub.add_parser(name, help=helptext, description=helptext)
         groups[name] = p.add_subparsers(dest="kind", required=True, metavar="KIND")
     for register in _registrars():

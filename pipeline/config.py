@@ -79,7 +79,7 @@ class BagSourceConfig:
     on_bad_stamp: Literal["log", "fail"] = "log"
 
 
-SourceConfig = Union[Hdf5SourceConfig, BagSourceConfig]
+SourceConfig = Hdf5SourceConfig | BagSourceConfig
 
 
 @dataclass(frozen=True)
@@ -170,7 +170,9 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
             return {}
         if not isinstance(value, dict):
             raise ConfigError(f"params: {where} must be a mapping, got {value!r}")
-        return {check_name(k, where): _convert(args[1], v, f"{where}.{k}") for k, v in value.items()}
+        return {
+            check_name(k, where): _convert(args[1], v, f"{where}.{k}") for k, v in value.items()
+        }
     if dataclasses.is_dataclass(tp):
         return _build(tp, value, where)
     if tp is float:

@@ -41,7 +41,9 @@ ATTR_SOURCE = "source"  # {"path", "sha256", ...}
 # a store to a handful of files (DVC's cost grows with file count).
 SHARD_BYTES = 64 * 2**20
 MAX_SHARD_ROWS = 65536
-VECTOR_CHUNK_ROWS = 1024  # low-dim rows per chunk: one frame a chunk would cost more index than data
+VECTOR_CHUNK_ROWS = (
+    1024  # low-dim rows per chunk: one frame a chunk would cost more index than data
+)
 
 
 @dataclass(frozen=True)

@@ -43,7 +43,9 @@ def _blosc(dtype: np.dtype) -> tuple[BloscCodec, numcodecs.Blosc]:
     return meta, numcodecs.Blosc(cname=_CNAME, clevel=_CLEVEL, shuffle=code, blocksize=0)
 
 
-def encode_shard(rows: np.ndarray, chunk_rows: int, shard_rows: int, codec: numcodecs.Blosc) -> bytes:
+def encode_shard(
+    rows: np.ndarray, chunk_rows: int, shard_rows: int, codec: numcodecs.Blosc
+) -> bytes:
     """Encode `rows` (at most one shard) as a zarr v3 sharding_indexed shard, index at the end."""
     n_chunks = shard_rows // chunk_rows
     index = np.full((n_chunks, 2), _EMPTY, dtype="<u8")
@@ -67,18 +69,28 @@ def encode_shard(rows: np.ndarray, chunk_rows: int, shard_rows: int, codec: numc
 class _ArrayWriter:
     """One per-frame array: buffers rows and hands full shards to the shard-writing thread."""
 
-    def __init__(self, root: Path, name: str, row_shape: tuple[int, ...], dtype: np.dtype,
-                 sink: queue.Queue[tuple[Path, bytes] | None], group: zarr.Group) -> None:
+    def __init__(
+        self,
+        root: Path,
+        name: str,
+        row_shape: tuple[int, ...],
+        dtype: np.dtype,
+        sink: queue.Queue[tuple[Path, bytes] | None],
+        group: zarr.Group,
+    ) -> None:
         self.name = name
         self.row_shape = row_shape
         self.dtype = np.dtype(dtype).newbyteorder("<")
         self.layout = schema.layout_for(row_shape, self.dtype)
         meta_codec, self.codec = _blosc(self.dtype)
         self.array = group.create_array(
-            name, shape=(0, *row_shape), dtype=self.dtype,
+            name,
+            shape=(0, *row_shape),
+            dtype=self.dtype,
             chunks=(self.layout.chunk_rows, *row_shape),
             shards=(self.layout.shard_rows, *row_shape),
-            compressors=meta_codec, fill_value=0,
+            compressors=meta_codec,
+            fill_value=0,
         )
         self.dir = root / name / "c"
         self.sink = sink
@@ -105,8 +117,9 @@ class _ArrayWriter:
     def _flush(self) -> None:
         if self.filled == 0:
             return
-        data = encode_shard(self.buffer[: self.filled], self.layout.chunk_rows,
-                            self.layout.shard_rows, self.codec)
+        data = encode_shard(
+            self.buffer[: self.filled], self.layout.chunk_rows, self.layout.shard_rows, self.codec
+        )
         key = self.dir / str(self.shards_written) / "/".join("0" * len(self.row_shape))
         self.sink.put((key, data))
         self.shards_written += 1
@@ -159,8 +172,9 @@ class StoreWriter:
     def add_array(self, name: str, row_shape: Sequence[int], dtype: Any) -> None:
         """Declare a per-frame array `data/<name>` with rows of `row_shape`."""
         key = f"{schema.DATA}/{name}"
-        self.arrays[key] = _ArrayWriter(self.tmp, key, tuple(row_shape), np.dtype(dtype),
-                                        self._queue, self.group)
+        self.arrays[key] = _ArrayWriter(
+            self.tmp, key, tuple(row_shape), np.dtype(dtype), self._queue, self.group
+        )
 
     def append(self, name: str, rows: np.ndarray) -> None:
         self._check()
@@ -191,8 +205,9 @@ class StoreWriter:
         self.group.create_array(schema.EPISODE_ENDS, data=ends, chunks=(max(1, len(ends)),))
         for name, values in self._meta.items():
             if values.dtype.kind in "US":
-                arr = self.group.create_array(name, shape=values.shape, dtype=str,
-                                              chunks=(max(1, len(values)),))
+                arr = self.group.create_array(
+                    name, shape=values.shape, dtype=str, chunks=(max(1, len(values)),)
+                )
                 if len(values):
                     arr[:] = values
             else:
@@ -222,8 +237,12 @@ class StoreWriter:
     def __enter__(self) -> StoreWriter:
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
         if self.tmp.exists():  # not committed: an error, or the caller gave up
             self.abort()
 
@@ -247,8 +266,9 @@ class Store:
         if kind is not None and found != kind:
             raise StoreError(f"{self.path}: is a {found!r} store; expected a {kind!r} store")
         self.kind: str = found
-        missing = [n for n in (schema.EPISODE_ENDS, *schema.REQUIRED_ARRAYS[found])
-                   if n not in self.group]
+        missing = [
+            n for n in (schema.EPISODE_ENDS, *schema.REQUIRED_ARRAYS[found]) if n not in self.group
+        ]
         if missing:
             raise StoreError(f"{self.path}: {found} store lacks {', '.join(missing)}")
         self.episode_ends: np.ndarray = np.asarray(self.group[schema.EPISODE_ENDS][:])

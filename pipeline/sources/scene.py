@@ -38,12 +38,18 @@ class Step:
 def _path(rng: np.random.Generator, n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Spoon position (n, 3) through the key poses of one scoop, smoothly interpolated."""
     start = np.array([rng.uniform(-0.05, 0.05), rng.uniform(0.12, 0.18), 0.20])
-    keys = np.array([
-        start,
-        [a[0], a[1], 0.12], [a[0], a[1], 0.03], [a[0], a[1], 0.12],
-        [b[0], b[1], 0.12], [b[0], b[1], 0.05], [b[0], b[1], 0.12],
-        start,
-    ])
+    keys = np.array(
+        [
+            start,
+            [a[0], a[1], 0.12],
+            [a[0], a[1], 0.03],
+            [a[0], a[1], 0.12],
+            [b[0], b[1], 0.12],
+            [b[0], b[1], 0.05],
+            [b[0], b[1], 0.12],
+            start,
+        ]
+    )
     # Uneven key times make demos differ in pace, as human demonstrations do.
     gaps = rng.uniform(0.7, 1.3, size=len(keys) - 1)
     times = np.concatenate([[0.0], np.cumsum(gaps)]) / gaps.sum()
@@ -68,8 +74,14 @@ class _Painter:
     def to_px(self, p: np.ndarray) -> np.ndarray:
         return (p[:2] - self.centre) * self.scale + self.size / 2
 
-    def disc(self, img: np.ndarray, centre: np.ndarray, radius: float, colour: tuple[int, ...],
-             ring: float = 0.0) -> None:
+    def disc(
+        self,
+        img: np.ndarray,
+        centre: np.ndarray,
+        radius: float,
+        colour: tuple[int, ...],
+        ring: float = 0.0,
+    ) -> None:
         # Only the disc's bounding box is touched: drawing cost follows the disc, not the image.
         x0, x1 = max(0, int(centre[0] - radius)), min(self.size, int(centre[0] + radius) + 2)
         y0, y1 = max(0, int(centre[1] - radius)), min(self.size, int(centre[1] + radius) + 2)
@@ -119,8 +131,13 @@ def scoop_episode(instance: str, n: int, seed: int, size: int = 128) -> Iterator
         p = pos[t]
         near_a = np.linalg.norm(p[:2] - a[:2]) < 0.02 and p[2] < 0.05
         near_b = np.linalg.norm(p[:2] - b[:2]) < 0.02 and p[2] < 0.07
-        loaded = moved < 1.0 and not near_b and t > 0 and pos[:t, 2].min() < 0.05 and (
-            pos[: t + 1, 0][pos[: t + 1, 2] < 0.07].max(initial=-1) < 0.0)
+        loaded = (
+            moved < 1.0
+            and not near_b
+            and t > 0
+            and pos[:t, 2].min() < 0.05
+            and (pos[: t + 1, 0][pos[: t + 1, 2] < 0.07].max(initial=-1) < 0.0)
+        )
         if near_b and pos[:t, 2].min() < 0.05:
             moved = min(1.0, moved + 0.15)
         images = {}
