@@ -120,7 +120,7 @@ def describe(path: Path) -> dict[str, Any]:
     for name, arr in store.iter_arrays():
         arrays[name] = {
             "shape": list(arr.shape),
-            "dtype": str(arr.dtype),
+            "dtype": "str" if arr.dtype.kind in "OTU" else str(arr.dtype),
             "chunks": list(arr.chunks),
             "shards": list(arr.shards) if arr.shards else None,
         }

@@ -35,7 +35,11 @@ def check_name(name: str, what: str) -> str:
 
 @dataclass(frozen=True)
 class ModelRef:
-    """A model: a Hugging Face id (with revision) or a local directory."""
+    """A model: a Hugging Face id (with revision) or a local directory.
+
+    `id` is read as a directory when it starts with `/`, `./`, `../` or `~`, or names an existing
+    directory; otherwise it is a Hub id looked up offline in the Hugging Face cache.
+    """
 
     id: str
     revision: str = "main"
@@ -43,9 +47,15 @@ class ModelRef:
 
 @dataclass(frozen=True)
 class ModelsConfig:
+    """The three models; `dir` (e.g. what `s2 models tiny DIR` wrote) overrides all three.
+
+    With `dir` set, the models load from `dir/detector`, `dir/segmenter` and `dir/depth`.
+    """
+
     detector: ModelRef = ModelRef("IDEA-Research/grounding-dino-tiny")
     segmenter: ModelRef = ModelRef("facebook/sam2.1-hiera-tiny")
     depth: ModelRef = ModelRef("depth-anything/Depth-Anything-V2-Small-hf")
+    dir: str | None = None
 
 
 @dataclass(frozen=True)
@@ -84,21 +94,38 @@ SourceConfig = Hdf5SourceConfig | BagSourceConfig
 
 @dataclass(frozen=True)
 class DepthConfig:
+    """Depth-Anything-V2: relative disparity, resized to the frame, normalised into [0, 1].
+
+    Normalisation is a robust min-max: the `low`/`high` quantiles of a frame (or of an episode)
+    map to 0 and 1, values beyond them are clipped; `low: 0, high: 1` is plain min-max.
+    """
+
     normalize: Literal["frame", "episode"] = "frame"
+    low: float = 0.02
+    high: float = 0.98
     batch_size: int = 8
-    device: str = "auto"
+    device: str = "auto"  # auto: CUDA when present, else CPU; or cpu, cuda, cuda:1, ...
 
 
 @dataclass(frozen=True)
 class SegmentConfig:
+    """Grounded-SAM2: Grounding DINO boxes from the prompt, one SAM2 mask per box, fused by max.
+
+    Thresholds default to the Grounded-SAM-2 local demo's. `fuse_mode: binary` fuses masks
+    thresholded at logit 0; `prob` fuses their sigmoid probabilities. The `max_detections`
+    highest-scoring boxes per frame are kept (and stored, padded to that K).
+    `detector_size` is Grounding DINO's shortest image edge (None: the processor's, 800).
+    """
+
     box_threshold: float = 0.35
     text_threshold: float = 0.25
     fuse: Literal["max"] = "max"
     fuse_mode: Literal["binary", "prob"] = "binary"
     per_class: bool = False
     max_detections: int = 16
+    detector_size: int | None = None
     batch_size: int = 8
-    device: str = "auto"
+    device: str = "auto"  # auto: CUDA when present, else CPU; or cpu, cuda, cuda:1, ...
 
 
 @dataclass(frozen=True)
@@ -159,17 +186,17 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
     if origin is Literal:
         if value not in args:
             allowed = ", ".join(repr(a) for a in args)
-            raise ConfigError(f"params: {where} is {value!r}; allowed: {allowed}")
+            raise ConfigError(f"{where} is {value!r}; allowed: {allowed}")
         return value
     if origin is list:
         if not isinstance(value, list):
-            raise ConfigError(f"params: {where} must be a list, got {value!r}")
+            raise ConfigError(f"{where} must be a list, got {value!r}")
         return [_convert(args[0], v, f"{where}[{i}]") for i, v in enumerate(value)]
     if origin is dict:
         if value is None:
             return {}
         if not isinstance(value, dict):
-            raise ConfigError(f"params: {where} must be a mapping, got {value!r}")
+            raise ConfigError(f"{where} must be a mapping, got {value!r}")
         return {
             check_name(k, where): _convert(args[1], v, f"{where}.{k}") for k, v in value.items()
         }
@@ -177,11 +204,11 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
         return _build(tp, value, where)
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"params: {where} must be a number, got {value!r}")
+            raise ConfigError(f"{where} must be a number, got {value!r}")
         return float(value)
     if tp is int or tp is bool or tp is str:
         if type(value) is not tp:
-            raise ConfigError(f"params: {where} must be {_type_name(tp)}, got {value!r}")
+            raise ConfigError(f"{where} must be {_type_name(tp)}, got {value!r}")
         return value
     raise TypeError(f"unsupported annotation {tp!r} at {where}")  # a bug here, not user input
 
@@ -192,26 +219,26 @@ def _hints(cls: Any) -> dict[str, Any]:
 
 def _convert_tagged(options: list[Any], value: Any, where: str) -> Any:
     if not isinstance(value, dict) or "kind" not in value:
-        raise ConfigError(f"params: {where} needs a 'kind' key")
+        raise ConfigError(f"{where} needs a 'kind' key")
     for option in options:
         if value["kind"] in typing.get_args(_hints(option)["kind"]):
             return _build(option, value, where)
     allowed = ", ".join(repr(typing.get_args(_hints(o)["kind"])[0]) for o in options)
-    raise ConfigError(f"params: {where}.kind is {value['kind']!r}; allowed: {allowed}")
+    raise ConfigError(f"{where}.kind is {value['kind']!r}; allowed: {allowed}")
 
 
 def _build(cls: Any, value: Any, where: str) -> Any:
     if value is None:
         value = {}
     if not isinstance(value, dict):
-        raise ConfigError(f"params: {where} must be a mapping, got {value!r}")
+        raise ConfigError(f"{where} must be a mapping, got {value!r}")
     hints = _hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(value) - set(fields))
     if unknown:
         known = ", ".join(fields)
         raise ConfigError(
-            f"params: unknown key {where + '.' if where else ''}{unknown[0]} (known keys: {known})"
+            f"unknown key {where + '.' if where else ''}{unknown[0]} (known keys: {known})"
         )
     kwargs = {}
     for name, f in fields.items():
@@ -219,7 +246,7 @@ def _build(cls: Any, value: Any, where: str) -> Any:
         if name in value:
             kwargs[name] = _convert(hints[name], value[name], path)
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-            raise ConfigError(f"params: missing required key {path}")
+            raise ConfigError(f"missing required key {path}")
     return cls(**kwargs)
 
 

@@ -39,7 +39,7 @@ ATTR_SOURCE = "source"  # {"path", "sha256", ...}
 
 # Shards hold whole chunks and are written whole, once; this bounds a writer's memory and keeps
 # a store to a handful of files (DVC's cost grows with file count).
-SHARD_BYTES = 64 * 2**20
+SHARD_BYTES = 32 * 2**20
 MAX_SHARD_ROWS = 65536
 VECTOR_CHUNK_ROWS = (
     1024  # low-dim rows per chunk: one frame a chunk would cost more index than data

@@ -17,10 +17,11 @@ import shutil
 import struct
 import threading
 import uuid
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import Any, Literal
 
 import google_crc32c
 import numcodecs
@@ -32,14 +33,17 @@ from pipeline import __version__, schema
 from pipeline.errors import StoreError
 
 _EMPTY = np.uint64(2**64 - 1)
-_CNAME, _CLEVEL = "lz4", 5
+_CNAME: Literal["lz4"] = "lz4"
+_CLEVEL = 5
+WRITERS = 2
 
 
 def _blosc(dtype: np.dtype) -> tuple[BloscCodec, numcodecs.Blosc]:
     """The same Blosc configuration as zarr metadata and as the encoder that writes the bytes."""
-    shuffle = "bitshuffle" if dtype.itemsize == 1 else "shuffle"
+    # Byte shuffling only pays for multi-byte types; on uint8 images bitshuffle costs 2.5x speed.
+    shuffle: Literal["noshuffle", "shuffle"] = "noshuffle" if dtype.itemsize == 1 else "shuffle"
     meta = BloscCodec(cname=_CNAME, clevel=_CLEVEL, shuffle=shuffle, typesize=dtype.itemsize)
-    code = numcodecs.Blosc.BITSHUFFLE if shuffle == "bitshuffle" else numcodecs.Blosc.SHUFFLE
+    code = numcodecs.Blosc.NOSHUFFLE if shuffle == "noshuffle" else numcodecs.Blosc.SHUFFLE
     return meta, numcodecs.Blosc(cname=_CNAME, clevel=_CLEVEL, shuffle=code, blocksize=0)
 
 
@@ -66,6 +70,21 @@ def encode_shard(
     return b"".join(parts)
 
 
+@dataclass(frozen=True)
+class _Shard:
+    """One shard's rows, handed to the writing thread, which encodes and writes them."""
+
+    key: Path
+    rows: np.ndarray
+    layout: schema.Layout
+    codec: numcodecs.Blosc
+
+    def write(self) -> None:
+        data = encode_shard(self.rows, self.layout.chunk_rows, self.layout.shard_rows, self.codec)
+        self.key.parent.mkdir(parents=True, exist_ok=True)
+        self.key.write_bytes(data)
+
+
 class _ArrayWriter:
     """One per-frame array: buffers rows and hands full shards to the shard-writing thread."""
 
@@ -75,7 +94,7 @@ class _ArrayWriter:
         name: str,
         row_shape: tuple[int, ...],
         dtype: np.dtype,
-        sink: queue.Queue[tuple[Path, bytes] | None],
+        sink: queue.Queue[_Shard | None],
         group: zarr.Group,
     ) -> None:
         self.name = name
@@ -104,24 +123,32 @@ class _ArrayWriter:
             raise StoreError(
                 f"array {self.name}: rows of shape {rows.shape[1:]} do not match {self.row_shape}"
             )
+
+        def copy(dest: np.ndarray, start: int, stop: int) -> None:
+            dest[...] = rows[start:stop]
+
+        self.fill(len(rows), copy)
+
+    def fill(self, n: int, read_into: Callable[[np.ndarray, int, int], None]) -> None:
+        """Add `n` rows by letting `read_into(dest, start, stop)` write rows start:stop into
+        `dest`, a view of the shard buffer: a reader (h5py's read_direct) fills it in place."""
         done = 0
-        while done < len(rows):
-            take = min(len(rows) - done, self.layout.shard_rows - self.filled)
-            self.buffer[self.filled : self.filled + take] = rows[done : done + take]
+        while done < n:
+            take = min(n - done, self.layout.shard_rows - self.filled)
+            read_into(self.buffer[self.filled : self.filled + take], done, done + take)
             self.filled += take
             done += take
             if self.filled == self.layout.shard_rows:
                 self._flush()
-        self.rows += len(rows)
+        self.rows += n
 
     def _flush(self) -> None:
         if self.filled == 0:
             return
-        data = encode_shard(
-            self.buffer[: self.filled], self.layout.chunk_rows, self.layout.shard_rows, self.codec
-        )
         key = self.dir / str(self.shards_written) / "/".join("0" * len(self.row_shape))
-        self.sink.put((key, data))
+        self.sink.put(_Shard(key, self.buffer[: self.filled], self.layout, self.codec))
+        # The full buffer now belongs to the writing thread; fill a fresh one meanwhile.
+        self.buffer = np.empty_like(self.buffer)
         self.shards_written += 1
         self.filled = 0
 
@@ -149,21 +176,29 @@ class StoreWriter:
         self.arrays: dict[str, _ArrayWriter] = {}
         self.episode_ends: list[int] = []
         self._meta: dict[str, np.ndarray] = {}
-        self._queue: queue.Queue[tuple[Path, bytes] | None] = queue.Queue(maxsize=4)
+        self._queue: queue.Queue[_Shard | None] = queue.Queue(maxsize=2)
         self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._write_shards, daemon=True)
-        self._thread.start()
+        # Two threads encode and write shards (Blosc releases the GIL) while the caller reads.
+        self._threads = [
+            threading.Thread(target=self._write_shards, daemon=True) for _ in range(WRITERS)
+        ]
+        for thread in self._threads:
+            thread.start()
 
     def _write_shards(self) -> None:
         while (item := self._queue.get()) is not None:
             if self._error is not None:
                 continue
-            key, data = item
             try:
-                key.parent.mkdir(parents=True, exist_ok=True)
-                key.write_bytes(data)
+                item.write()
             except BaseException as exc:  # surfaced by the next append or commit
                 self._error = exc
+
+    def _stop_writers(self) -> None:
+        for _ in self._threads:
+            self._queue.put(None)
+        for thread in self._threads:
+            thread.join()
 
     def _check(self) -> None:
         if self._error is not None:
@@ -177,8 +212,14 @@ class StoreWriter:
         )
 
     def append(self, name: str, rows: np.ndarray) -> None:
+        """Add rows to `data/<name>` (converted to its dtype)."""
         self._check()
         self.arrays[f"{schema.DATA}/{name}"].append(rows)
+
+    def fill(self, name: str, n: int, read_into: Callable[[np.ndarray, int, int], None]) -> None:
+        """Add `n` rows to `data/<name>` read straight into the shard buffer (no extra copy)."""
+        self._check()
+        self.arrays[f"{schema.DATA}/{name}"].fill(n, read_into)
 
     def end_episode(self) -> None:
         """Close the current episode; every array must have the same number of rows."""
@@ -198,8 +239,7 @@ class StoreWriter:
         """Flush every shard, write meta and attributes, and rename the store into place."""
         for a in self.arrays.values():
             a.finish()
-        self._queue.put(None)
-        self._thread.join()
+        self._stop_writers()
         self._check()
         ends = np.asarray(self.episode_ends, dtype=np.int64)
         self.group.create_array(schema.EPISODE_ENDS, data=ends, chunks=(max(1, len(ends)),))
@@ -230,8 +270,7 @@ class StoreWriter:
         return self.path
 
     def abort(self) -> None:
-        self._queue.put(None)
-        self._thread.join()
+        self._stop_writers()
         shutil.rmtree(self.tmp, ignore_errors=True)
 
     def __enter__(self) -> StoreWriter:
@@ -265,13 +304,15 @@ class Store:
             raise StoreError(f"{self.path}: cannot read a store of {why}")
         if kind is not None and found != kind:
             raise StoreError(f"{self.path}: is a {found!r} store; expected a {kind!r} store")
-        self.kind: str = found
+        self.kind: str = str(found)
         missing = [
-            n for n in (schema.EPISODE_ENDS, *schema.REQUIRED_ARRAYS[found]) if n not in self.group
+            n
+            for n in (schema.EPISODE_ENDS, *schema.REQUIRED_ARRAYS[self.kind])
+            if n not in self.group
         ]
         if missing:
             raise StoreError(f"{self.path}: {found} store lacks {', '.join(missing)}")
-        self.episode_ends: np.ndarray = np.asarray(self.group[schema.EPISODE_ENDS][:])
+        self.episode_ends: np.ndarray = self.read(schema.EPISODE_ENDS)
 
     @property
     def n_episodes(self) -> int:
@@ -289,6 +330,10 @@ class Store:
             raise StoreError(f"{self.path}: no array {key}; it has {', '.join(self.data_keys())}")
         return node
 
+    def read(self, name: str) -> np.ndarray:
+        """The whole of a (small) array, e.g. one under meta/."""
+        return np.asarray(self.array(name)[...])
+
     def data_keys(self) -> list[str]:
         data = self.group.get(schema.DATA)
         return sorted(data.array_keys()) if isinstance(data, zarr.Group) else []
@@ -296,7 +341,7 @@ class Store:
     def meta_strings(self, name: str) -> list[str]:
         if name not in self.group:
             return [""] * self.n_episodes
-        return [str(s) for s in self.group[name][:]]
+        return [str(s) for s in self.read(name)]
 
     @property
     def episode_names(self) -> list[str]:
@@ -306,7 +351,10 @@ class Store:
         node = self.group.get(schema.FILTER_PREFIX.rstrip("/"))
         if not isinstance(node, zarr.Group):
             return {}
-        return {k: [int(i) for i in node[k][:]] for k in sorted(node.array_keys())}
+        return {
+            k: [int(i) for i in self.read(f"{schema.FILTER_PREFIX}{k}")]
+            for k in sorted(node.array_keys())
+        }
 
     def episode_slice(self, i: int) -> slice:
         start = int(self.episode_ends[i - 1]) if i > 0 else 0

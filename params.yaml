@@ -1,0 +1,31 @@
+# Parameters of the pipeline. Each section is validated by pipeline/config.py: a misspelt or
+# unknown key is an error. Names under sources / variants / experiments become paths:
+# lower-case letters, digits, '_' and '-'.
+
+models:                 # Hugging Face ids + revisions, or local directories
+  detector: {id: IDEA-Research/grounding-dino-tiny, revision: main}
+  segmenter: {id: facebook/sam2.1-hiera-tiny, revision: main}
+  depth: {id: depth-anything/Depth-Anything-V2-Small-hf, revision: main}
+
+sources:                # one import@<name> stage each -> data/imported/<name>.zarr
+  scoop_rice:
+    kind: hdf5
+    path: data/raw/scoop_rice.hdf5
+    cameras: [robot0_eye_in_hand_image, robot0_agentview_left_image]
+  scoop_cereal:
+    kind: hdf5
+    path: data/raw/scoop_cereal.hdf5
+    cameras: [robot0_eye_in_hand_image, robot0_agentview_left_image]
+
+depth: {normalize: frame, batch_size: 8}
+segment: {box_threshold: 0.35, text_threshold: 0.25, fuse: max, batch_size: 8}
+
+variants:               # a variant = a source seen through a prompt
+  rice: {source: scoop_rice, prompt: "rice. bowl."}
+  cereal: {source: scoop_cereal, prompt: "cereal. bowl."}
+
+ray: {address: null, num_gpus_per_actor: 0, actors: 1}
+
+experiments:
+  s2_rice: {variant: rice, obs: [mask, depth], eval_on: [cereal]}
+  rgb_rice: {variant: rice, obs: [rgb], eval_on: [cereal]}

@@ -1,0 +1,412 @@
+"""robomimic-schema HDF5 files (RoboCasa's included): import, and the synthetic sample writer.
+
+The only module that imports h5py. Layout read (robomimic's documented dataset structure):
+`data/demo_N/{actions, obs/<key>}`, `data.attrs["env_args"]` (JSON), `demo.attrs["ep_meta"]`
+(RoboCasa: JSON with `lang`), `mask/<filter key>` (demo names). Everything that can be checked
+without reading images is checked before the first frame is written, so bad input fails fast;
+images are then streamed in blocks, so memory stays bounded whatever the file's size.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+from tqdm import tqdm
+
+from pipeline import schema
+from pipeline.errors import SourceError, StoreError
+from pipeline.sources import scene
+from pipeline.store import StoreWriter
+
+DEMO_RE = re.compile(r"demo_(\d+)")
+BLOCK_BYTES = 32 * 2**20  # read this much of one dataset at a time
+STATES_TO_OBS = (
+    "observations must be extracted first, e.g. with robomimic's "
+    "scripts/dataset_states_to_obs.py or RoboCasa's scripts/dataset_states_to_obs.py"
+)
+
+
+@dataclass
+class Hdf5ImportReport:
+    """What an import did, for the command line and the store's attributes."""
+
+    episodes: int = 0
+    frames: int = 0
+    cameras: list[str] = field(default_factory=list)
+    lowdim: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """What will be imported: validated before anything is written."""
+
+    demos: list[str]
+    lengths: list[int]
+    cameras: list[str]
+    lowdim: list[str]
+    shapes: dict[str, tuple[tuple[int, ...], np.dtype]]  # obs key -> (row shape, dtype)
+    action_shape: tuple[int, ...]
+    instructions: list[str]
+    filters: dict[str, list[int]]  # filter key -> indices into demos
+    env_args: Any
+
+
+def demo_order(names: Sequence[str]) -> list[str]:
+    """Demo groups in numeric order (demo_2 before demo_10); other names are not demos."""
+    demos = [(int(m.group(1)), n) for n in names if (m := DEMO_RE.fullmatch(n))]
+    return [n for _, n in sorted(demos)]
+
+
+def _open(src: Path) -> h5py.File:
+    if not src.is_file():
+        raise SourceError(f"{src}: no such file")
+    if not h5py.is_hdf5(src):
+        raise SourceError(
+            f"{src}: not an HDF5 file (no HDF5 signature); expected a robomimic .hdf5"
+        )
+    try:
+        return h5py.File(src, "r")
+    except OSError as exc:
+        raise SourceError(
+            f"{src}: cannot be opened as HDF5, truncated or damaged? ({exc})"
+        ) from None
+
+
+def _decode(value: Any) -> str:
+    return value.decode() if isinstance(value, bytes) else str(value)
+
+
+def _json_attr(src: Path, where: str, value: Any) -> Any:
+    try:
+        return json.loads(_decode(value))
+    except json.JSONDecodeError:
+        raise SourceError(f"{src}: {where} is not valid JSON") from None
+
+
+def _instruction(src: Path, demo: h5py.Group) -> str:
+    if "ep_meta" not in demo.attrs:
+        return ""
+    meta = _json_attr(src, f"{demo.name}.attrs['ep_meta']", demo.attrs["ep_meta"])
+    return str(meta.get("lang", "")) if isinstance(meta, dict) else ""
+
+
+def _select(
+    src: Path, what: str, asked: list[str] | None, default: list[str], present: list[str]
+) -> list[str]:
+    if asked is None:
+        return default
+    missing = [k for k in asked if k not in present]
+    if missing:
+        raise SourceError(
+            f"{src}: {what} key {missing[0]!r} is not in obs; keys that exist: {', '.join(present)}"
+        )
+    return list(dict.fromkeys(asked))
+
+
+def _plan(
+    src: Path,
+    f: h5py.File,
+    cameras: list[str] | None,
+    lowdim: list[str] | None,
+    filter_key: str | None,
+) -> _Plan:
+    data = f.get("data")
+    if not isinstance(data, h5py.Group):
+        raise SourceError(f"{src}: no 'data' group; not a robomimic-schema file")
+    all_demos = demo_order(list(data.keys()))
+    if not all_demos:
+        raise SourceError(f"{src}: 'data' has no demo_N groups")
+    masks = f.get("mask")
+    filter_names: dict[str, list[str]] = {}
+    if isinstance(masks, h5py.Group):
+        for key in masks:
+            filter_names[key] = [_decode(v) for v in masks[key][()]]
+    demos = all_demos
+    if filter_key is not None:
+        if filter_key not in filter_names:
+            have = ", ".join(filter_names) or "none"
+            raise SourceError(f"{src}: no filter key {filter_key!r} in mask/ (filter keys: {have})")
+        subset = set(filter_names[filter_key])
+        unknown = sorted(subset - set(all_demos))
+        if unknown:
+            raise SourceError(
+                f"{src}: mask/{filter_key} names {unknown[0]!r}, which is not in data"
+            )
+        demos = [d for d in all_demos if d in subset]
+        if not demos:
+            raise SourceError(f"{src}: mask/{filter_key} is empty; nothing to import")
+
+    first = data[demos[0]]
+    if "obs" not in first:
+        kind = "raw robosuite demo file" if "states" in first else "file without observations"
+        raise SourceError(f"{src}: {demos[0]} has no obs group: this is a {kind}; {STATES_TO_OBS}")
+    obs_keys = sorted(first["obs"].keys())
+    image_keys = [k for k in obs_keys if k.endswith("_image")]
+    cams = _select(src, "camera", cameras, image_keys, obs_keys)
+    low = _select(src, "low-dim", lowdim, [k for k in obs_keys if k not in image_keys], obs_keys)
+    if not cams and not low:
+        raise SourceError(f"{src}: {demos[0]}/obs has no datasets to import")
+    shapes: dict[str, tuple[tuple[int, ...], np.dtype]] = {}
+    for key in cams + low:
+        ds = first["obs"][key]
+        shapes[key] = (tuple(ds.shape[1:]), ds.dtype)
+        if key in cams and (len(ds.shape) != 4 or ds.shape[-1] != 3 or ds.dtype != np.uint8):
+            raise SourceError(
+                f"{src}: camera {key} in {demos[0]} is {ds.dtype} {ds.shape}; expected (T,H,W,3) uint8"
+            )
+    action_shape: tuple[int, ...] | None = None
+    lengths, instructions = [], []
+    for name in demos:
+        demo = data[name]
+        where = f"{src}: {name}"
+        if "obs" not in demo:
+            raise SourceError(f"{where} has no obs group; {STATES_TO_OBS}")
+        if "actions" not in demo:
+            raise SourceError(f"{where} has no 'actions' dataset (keys: {', '.join(demo.keys())})")
+        actions = demo["actions"]
+        n = actions.shape[0]
+        if n == 0:
+            raise SourceError(f"{where} has zero steps; remove it or filter it out with a mask key")
+        if action_shape is None:
+            action_shape = tuple(actions.shape[1:])
+        elif tuple(actions.shape[1:]) != action_shape:
+            raise SourceError(
+                f"{where}: actions are {actions.shape[1:]} wide, earlier demos {action_shape}"
+            )
+        for key in cams + low:
+            if key not in demo["obs"]:
+                have = ", ".join(sorted(demo["obs"].keys()))
+                raise SourceError(f"{where}: obs/{key} is missing; keys that exist: {have}")
+            ds = demo["obs"][key]
+            if ds.shape[0] != n:
+                raise SourceError(f"{where}: obs/{key} has {ds.shape[0]} steps but actions has {n}")
+            if tuple(ds.shape[1:]) != shapes[key][0]:
+                raise SourceError(
+                    f"{where}: obs/{key} rows are {ds.shape[1:]}, in {demos[0]} {shapes[key][0]}"
+                )
+        values = np.asarray(actions[()], dtype=np.float64)
+        bad = ~np.isfinite(values)
+        if bad.any():
+            step = int(np.argwhere(bad)[0][0])
+            raise SourceError(f"{where}: actions contain NaN or inf (first at step {step})")
+        lengths.append(n)
+        instructions.append(_instruction(src, demo))
+    position = {d: i for i, d in enumerate(demos)}
+    filters = {
+        k: [position[d] for d in demo_order(v) if d in position] for k, v in filter_names.items()
+    }
+    env_args = (
+        _json_attr(src, "data.attrs['env_args']", data.attrs["env_args"])
+        if "env_args" in data.attrs
+        else None
+    )
+    assert action_shape is not None
+    return _Plan(demos, lengths, cams, low, shapes, action_shape, instructions, filters, env_args)
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        while block := f.read(8 * 2**20):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _in_background(fn: Callable[[], str]) -> Callable[[], str]:
+    """Run `fn` in a thread (hashing overlaps the import); the returned call waits for it."""
+    result: list[str] = []
+    thread = threading.Thread(target=lambda: result.append(fn()), daemon=True)
+    thread.start()
+
+    def wait() -> str:
+        thread.join()
+        return result[0]
+
+    return wait
+
+
+def _copy(writer: StoreWriter, name: str, ds: h5py.Dataset, dtype: np.dtype) -> None:
+    """Stream one dataset into the store: HDF5 reads (and casts) straight into shard buffers."""
+    if ds.dtype == dtype and ds.compression is None:
+
+        def read_into(dest: np.ndarray, start: int, stop: int) -> None:
+            ds.read_direct(dest, np.s_[start:stop])
+
+        writer.fill(name, ds.shape[0], read_into)
+        return
+    row_bytes = max(1, int(np.prod(ds.shape[1:])) * ds.dtype.itemsize)
+    block = max(1, BLOCK_BYTES // row_bytes)
+    if ds.chunks:  # whole HDF5 chunks per read: each compressed chunk is decoded once
+        block = max(ds.chunks[0], block // ds.chunks[0] * ds.chunks[0])
+    for start in range(0, ds.shape[0], block):
+        writer.append(name, np.asarray(ds[start : start + block], dtype=dtype))
+
+
+def import_hdf5(
+    src: str | Path,
+    out: str | Path,
+    *,
+    cameras: list[str] | None = None,
+    lowdim: list[str] | None = None,
+    filter_key: str | None = None,
+    force: bool = False,
+    progress: bool = False,
+    params: dict[str, Any] | None = None,
+) -> Hdf5ImportReport:
+    """Import a robomimic / RoboCasa HDF5 file into an 'imported' store at `out`.
+
+    Cameras keep their obs key names and stay uint8 as stored; low-dim observations and
+    actions become float32 (the documented cast). Raises SourceError / StoreError on bad input,
+    in which case nothing is written.
+    """
+    src, out = Path(src), Path(out)
+    if out.exists() and not force:
+        raise StoreError(f"{out}: already exists; pass --force to replace it")
+    digest = _in_background(lambda: file_sha256(src)) if src.is_file() else None
+    with _open(src) as f:
+        plan = _plan(src, f, cameras, lowdim, filter_key)
+        data = f["data"]
+        report = Hdf5ImportReport(cameras=plan.cameras, lowdim=plan.lowdim)
+        with StoreWriter(out, "imported", force=force) as writer:
+            for key in plan.cameras:
+                writer.add_array(key, plan.shapes[key][0], np.uint8)
+            for key in plan.lowdim:
+                writer.add_array(key, plan.shapes[key][0], np.float32)
+            writer.add_array("action", plan.action_shape, np.float32)
+            bar = tqdm(
+                total=sum(plan.lengths),
+                unit="frame",
+                desc=f"import {src.name}",
+                disable=not progress,
+            )
+            for name, n in zip(plan.demos, plan.lengths, strict=True):
+                demo = data[name]
+                try:
+                    for key in plan.cameras:
+                        _copy(writer, key, demo["obs"][key], np.dtype(np.uint8))
+                    for key in plan.lowdim:
+                        _copy(writer, key, demo["obs"][key], np.dtype(np.float32))
+                    _copy(writer, "action", demo["actions"], np.dtype(np.float32))
+                except OSError as exc:
+                    raise SourceError(
+                        f"{src}: {name} cannot be read, truncated or damaged? ({exc})"
+                    ) from None
+                writer.end_episode()
+                bar.update(n)
+            bar.close()
+            writer.set_meta(schema.EPISODE_NAME, np.array(plan.demos))
+            writer.set_meta(schema.EPISODE_INSTRUCTION, np.array(plan.instructions))
+            for key, indices in plan.filters.items():
+                writer.set_meta(f"{schema.FILTER_PREFIX}{key}", np.asarray(indices, dtype=np.int64))
+            attrs: dict[str, Any] = {
+                schema.ATTR_PARAMS: params
+                if params is not None
+                else {"cameras": cameras, "lowdim": lowdim, "filter_key": filter_key},
+                schema.ATTR_SOURCE: {
+                    "kind": "hdf5",
+                    "path": str(src),
+                    "sha256": digest() if digest else None,
+                    "env_args": plan.env_args,
+                    "synthetic": bool(f.attrs.get("synthetic", False)),
+                },
+                "cameras": plan.cameras,
+                "lowdim": plan.lowdim,
+            }
+            writer.commit(attrs)
+    report.episodes, report.frames = len(plan.demos), sum(plan.lengths)
+    return report
+
+
+def write_sample_hdf5(
+    out: str | Path,
+    *,
+    instance: str = "rice",
+    demos: int = 6,
+    seed: int = 0,
+    frames: int | None = None,
+    compress: bool = False,
+    force: bool = False,
+) -> Path:
+    """Write a synthetic RoboCasa-layout file of bowl-to-bowl scooping (see pipeline.sources.scene).
+
+    Layout as RoboCasa's: three 128x128 cameras under obs/, eef pose and gripper low-dim keys,
+    12-D actions, `ep_meta` JSON with `lang` per demo, `env_args`, and train/valid filter keys.
+    Written to a temporary sibling and renamed, so an interrupted run leaves nothing behind.
+    """
+    out = Path(out)
+    if demos < 1:
+        raise SourceError(f"{out}: --demos must be at least 1")
+    if out.exists() and not force:
+        raise StoreError(f"{out}: already exists; pass --force to replace it")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.partial")
+    rng = np.random.default_rng(seed)
+    opts: dict[str, Any] = {"compression": "gzip", "compression_opts": 4} if compress else {}
+    try:
+        with h5py.File(tmp, "w") as f:
+            f.attrs["synthetic"] = True
+            f.attrs["description"] = (
+                f"s2-pipeline synthetic {instance} scooping sample (not real data)"
+            )
+            data = f.create_group("data")
+            env_args = {
+                "env_name": "ScoopBowlToBowl",
+                "type": 1,
+                "env_kwargs": {"instance": instance},
+            }
+            data.attrs["env_args"] = json.dumps(env_args)
+            names = []
+            total = 0
+            for i in range(demos):
+                n = int(frames) if frames else int(rng.integers(40, 61))
+                steps = list(scene.scoop_episode(instance, n, seed=seed * 1000 + i))
+                name = f"demo_{i + 1}"
+                names.append(name)
+                demo = data.create_group(name)
+                demo.attrs["num_samples"] = n
+                demo.attrs["ep_meta"] = json.dumps(
+                    {"lang": scene.INSTRUCTIONS[instance], "instance": instance}
+                )
+                for cam in scene.CAMERAS:
+                    img = np.stack([s.images[cam] for s in steps])
+                    demo.create_dataset(
+                        f"obs/{cam}_image",
+                        data=img,
+                        chunks=(1, *img.shape[1:]) if compress else None,
+                        **opts,
+                    )
+                demo.create_dataset(
+                    "obs/robot0_eef_pos",
+                    data=np.stack([s.eef_pos for s in steps]).astype(np.float64),
+                )
+                demo.create_dataset(
+                    "obs/robot0_eef_quat",
+                    data=np.stack([s.eef_quat for s in steps]).astype(np.float64),
+                )
+                demo.create_dataset(
+                    "obs/robot0_gripper_qpos",
+                    data=np.stack([s.gripper_qpos for s in steps]).astype(np.float64),
+                )
+                demo.create_dataset(
+                    "actions", data=np.stack([s.action for s in steps]).astype(np.float64)
+                )
+                demo.create_dataset("rewards", data=np.zeros(n))
+                demo.create_dataset("dones", data=np.r_[np.zeros(n - 1), 1].astype(np.int64))
+                total += n
+            data.attrs["total"] = total
+            n_valid = max(1, demos // 5) if demos > 1 else 0
+            f.create_dataset("mask/train", data=np.array(names[: demos - n_valid], dtype="S"))
+            f.create_dataset("mask/valid", data=np.array(names[demos - n_valid :], dtype="S"))
+        tmp.replace(out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return out

@@ -1,0 +1,73 @@
+"""Shared fixtures: small sample files, a robomimic-file builder and an in-process CLI runner."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+import pytest
+
+from pipeline.cli import main
+from pipeline.sources.hdf5 import write_sample_hdf5
+
+REPO = Path(__file__).resolve().parents[1]
+REALDATA = REPO.parent / "shared" / "realdata"
+
+
+@pytest.fixture(scope="session")
+def sample_h5(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small RoboCasa-layout sample: 3 demos of 12 steps."""
+    path = tmp_path_factory.mktemp("sample") / "rice.hdf5"
+    write_sample_hdf5(path, instance="rice", demos=3, seed=3, frames=12)
+    return path
+
+
+def write_robomimic(path: Path, demos: dict[str, dict[str, Any]], *, masks: dict[str, list[str]]
+                    | None = None, env_args: dict[str, Any] | None = None,
+                    compression: str | None = None) -> Path:
+    """Write a robomimic-schema file: demos[name] = {"obs": {key: array}, "actions": array,
+    "lang": optional instruction}."""
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        if env_args is not None:
+            data.attrs["env_args"] = json.dumps(env_args)
+        for name, demo in demos.items():
+            g = data.create_group(name)
+            for key, value in demo.get("obs", {}).items():
+                g.create_dataset(f"obs/{key}", data=value, compression=compression)
+            if "actions" in demo:
+                g.create_dataset("actions", data=demo["actions"])
+            if "lang" in demo:
+                g.attrs["ep_meta"] = json.dumps({"lang": demo["lang"]})
+        for key, names in (masks or {}).items():
+            f.create_dataset(f"mask/{key}", data=np.array(names, dtype="S"))
+    return path
+
+
+def random_demo(rng: np.random.Generator, n: int, *, cams: tuple[str, ...] = ("agentview_image",),
+                size: int = 8, lang: str | None = None) -> dict[str, Any]:
+    demo: dict[str, Any] = {
+        "obs": {c: rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8) for c in cams},
+        "actions": rng.normal(size=(n, 7)),
+    }
+    demo["obs"]["robot0_eef_pos"] = rng.normal(size=(n, 3))
+    demo["obs"]["object"] = rng.normal(size=(n, 10)).astype(np.float32)
+    if lang is not None:
+        demo["lang"] = lang
+    return demo
+
+
+@pytest.fixture
+def run_cli(capsys: pytest.CaptureFixture[str]) -> Callable[..., tuple[int, str, str]]:
+    """Run `s2 ARGS...` in-process; return (exit status, stdout, stderr)."""
+
+    def run(*args: str | Path) -> tuple[int, str, str]:
+        rc = main([str(a) for a in args])
+        out = capsys.readouterr()
+        return rc, out.out, out.err
+
+    return run
