@@ -21,7 +21,10 @@ from tests.conftest import REALDATA, random_demo, write_robomimic
 
 def test_demo_order_is_numeric() -> None:
     assert demo_order(["demo_10", "demo_2", "demo_1", "mask", "demo_x"]) == [
-        "demo_1", "demo_2", "demo_10"]
+        "demo_1",
+        "demo_2",
+        "demo_10",
+    ]
 
 
 def test_sample_imports_exactly(sample_h5: Path, tmp_path: Path) -> None:
@@ -46,8 +49,10 @@ def test_sample_imports_exactly(sample_h5: Path, tmp_path: Path) -> None:
         np.testing.assert_array_equal(store.array("action")[:], actions.astype(np.float32))
         assert store.array("action").shape == (36, 12)
         env_args = json.loads(f["data"].attrs["env_args"])
-    assert store.meta_strings(schema.EPISODE_INSTRUCTION) == [
-        "scoop the rice from the left bowl into the right bowl"] * 3
+    assert (
+        store.meta_strings(schema.EPISODE_INSTRUCTION)
+        == ["scoop the rice from the left bowl into the right bowl"] * 3
+    )
     assert store.filter_keys() == {"train": [0, 1], "valid": [2]}
     assert store.attrs["source"]["env_args"] == env_args
     assert store.attrs["source"]["synthetic"] is True
@@ -59,10 +64,15 @@ def test_sample_imports_exactly(sample_h5: Path, tmp_path: Path) -> None:
 
 def test_numbering_gaps_and_order(tmp_path: Path) -> None:
     rng = np.random.default_rng(0)
-    demos = {name: random_demo(rng, n, lang=f"task {name}") for name, n in
-             [("demo_10", 3), ("demo_2", 5), ("demo_0", 2), ("demo_7", 4)]}
-    src = write_robomimic(tmp_path / "gaps.hdf5", demos,
-                          masks={"train": ["demo_10", "demo_0"], "valid": ["demo_7", "demo_2"]})
+    demos = {
+        name: random_demo(rng, n, lang=f"task {name}")
+        for name, n in [("demo_10", 3), ("demo_2", 5), ("demo_0", 2), ("demo_7", 4)]
+    }
+    src = write_robomimic(
+        tmp_path / "gaps.hdf5",
+        demos,
+        masks={"train": ["demo_10", "demo_0"], "valid": ["demo_7", "demo_2"]},
+    )
     store = Store(import_hdf5(src, tmp_path / "out.zarr") and tmp_path / "out.zarr")
     order = ["demo_0", "demo_2", "demo_7", "demo_10"]
     assert store.episode_names == order
@@ -70,7 +80,8 @@ def test_numbering_gaps_and_order(tmp_path: Path) -> None:
     want = np.concatenate([demos[d]["obs"]["agentview_image"] for d in order])
     np.testing.assert_array_equal(store.array("agentview_image")[:], want)
     np.testing.assert_array_equal(
-        store.array("object")[:], np.concatenate([demos[d]["obs"]["object"] for d in order]))
+        store.array("object")[:], np.concatenate([demos[d]["obs"]["object"] for d in order])
+    )
     assert store.meta_strings(schema.EPISODE_INSTRUCTION) == [f"task {d}" for d in order]
     assert store.filter_keys() == {"train": [0, 3], "valid": [1, 2]}
 
@@ -78,8 +89,11 @@ def test_numbering_gaps_and_order(tmp_path: Path) -> None:
 def test_filter_key_imports_one_subset(tmp_path: Path) -> None:
     rng = np.random.default_rng(1)
     demos = {f"demo_{i}": random_demo(rng, i + 1) for i in range(1, 6)}
-    src = write_robomimic(tmp_path / "f.hdf5", demos,
-                          masks={"valid": ["demo_4", "demo_2"], "train": ["demo_1", "demo_3"]})
+    src = write_robomimic(
+        tmp_path / "f.hdf5",
+        demos,
+        masks={"valid": ["demo_4", "demo_2"], "train": ["demo_1", "demo_3"]},
+    )
     out = tmp_path / "valid.zarr"
     import_hdf5(src, out, filter_key="valid")
     store = Store(out)
@@ -98,9 +112,14 @@ def test_camera_and_lowdim_selection(tmp_path: Path) -> None:
     import_hdf5(src, out, cameras=["wrist_image"], lowdim=["object"])
     store = Store(out)
     assert store.data_keys() == ["action", "object", "wrist_image"]
-    np.testing.assert_array_equal(store.array("wrist_image")[:], demos["demo_1"]["obs"]["wrist_image"])
-    with pytest.raises(SourceError, match="camera key 'left_image' is not in obs; keys that exist: "
-                       "frontview_image, object, robot0_eef_pos, wrist_image"):
+    np.testing.assert_array_equal(
+        store.array("wrist_image")[:], demos["demo_1"]["obs"]["wrist_image"]
+    )
+    with pytest.raises(
+        SourceError,
+        match="camera key 'left_image' is not in obs; keys that exist: "
+        "frontview_image, object, robot0_eef_pos, wrist_image",
+    ):
         import_hdf5(src, tmp_path / "d.zarr", cameras=["left_image"])
     with pytest.raises(SourceError, match="low-dim key 'joint_pos'"):
         import_hdf5(src, tmp_path / "d.zarr", lowdim=["joint_pos"])
@@ -149,37 +168,55 @@ def test_bad_inputs(tmp_path: Path) -> None:
 
     short = random_demo(rng, 5)
     short["actions"] = short["actions"][:4]
-    _expect(write_robomimic(tmp_path / "len.hdf5", {"demo_1": short}), tmp_path,
-            "demo_1: obs/agentview_image has 5 steps but actions has 4")
+    _expect(
+        write_robomimic(tmp_path / "len.hdf5", {"demo_1": short}),
+        tmp_path,
+        "demo_1: obs/agentview_image has 5 steps but actions has 4",
+    )
 
     for bad in (np.nan, np.inf):
         demo = random_demo(rng, 5)
         demo["actions"][3, 2] = bad
-        _expect(write_robomimic(tmp_path / "nan.hdf5", {"demo_1": random_demo(rng, 2),
-                                                         "demo_2": demo}),
-                tmp_path, r"demo_2: actions contain NaN or inf \(first at step 3\)")
+        _expect(
+            write_robomimic(tmp_path / "nan.hdf5", {"demo_1": random_demo(rng, 2), "demo_2": demo}),
+            tmp_path,
+            r"demo_2: actions contain NaN or inf \(first at step 3\)",
+        )
 
-    _expect(write_robomimic(tmp_path / "zero.hdf5", {"demo_1": random_demo(rng, 3),
-                                                      "demo_3": random_demo(rng, 0)}),
-            tmp_path, "demo_3 has zero steps")
+    _expect(
+        write_robomimic(
+            tmp_path / "zero.hdf5", {"demo_1": random_demo(rng, 3), "demo_3": random_demo(rng, 0)}
+        ),
+        tmp_path,
+        "demo_3 has zero steps",
+    )
 
     other = random_demo(rng, 3)
     del other["obs"]["object"]
-    _expect(write_robomimic(tmp_path / "keys.hdf5", {"demo_1": random_demo(rng, 3),
-                                                      "demo_2": other}),
-            tmp_path, "demo_2: obs/object is missing; keys that exist: agentview_image, "
-            "robot0_eef_pos")
+    _expect(
+        write_robomimic(tmp_path / "keys.hdf5", {"demo_1": random_demo(rng, 3), "demo_2": other}),
+        tmp_path,
+        "demo_2: obs/object is missing; keys that exist: agentview_image, robot0_eef_pos",
+    )
 
 
-@pytest.mark.parametrize("name", ["robosuite_v1.4_Lift_demo.hdf5",
-                                  "robosuite_v0.3_SawyerLift_demo.hdf5",
-                                  "robosuite_v0.3_BaxterPegInHole_demo.hdf5"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "robosuite_v1.4_Lift_demo.hdf5",
+        "robosuite_v0.3_SawyerLift_demo.hdf5",
+        "robosuite_v0.3_BaxterPegInHole_demo.hdf5",
+    ],
+)
 def test_real_robosuite_files_are_refused_clearly(name: str, tmp_path: Path) -> None:
     src = tmp_path / name
     shutil.copy(REALDATA / "hdf5" / name, src)
     before = src.read_bytes()
-    _expect(src, tmp_path, "raw robosuite demo file; observations must be extracted first.*"
-            "dataset_states_to_obs")
+    _expect(
+        src,
+        tmp_path,
+        "raw robosuite demo file; observations must be extracted first.*dataset_states_to_obs",
+    )
     assert src.read_bytes() == before  # inputs are never modified
 
 
@@ -194,8 +231,16 @@ def test_output_exists_needs_force(sample_h5: Path, tmp_path: Path) -> None:
 
 def test_cli_import_inspect_and_errors(sample_h5: Path, tmp_path: Path, run_cli) -> None:
     out = tmp_path / "cli.zarr"
-    rc, text, _ = run_cli("import", "hdf5", sample_h5, out, "--camera",
-                          "robot0_eye_in_hand_image", "--lowdim", "robot0_eef_pos")
+    rc, text, _ = run_cli(
+        "import",
+        "hdf5",
+        sample_h5,
+        out,
+        "--camera",
+        "robot0_eye_in_hand_image",
+        "--lowdim",
+        "robot0_eef_pos",
+    )
     assert rc == 0 and out.exists()
     rc, text, _ = run_cli("inspect", out)
     assert rc == 0
@@ -207,20 +252,45 @@ def test_cli_import_inspect_and_errors(sample_h5: Path, tmp_path: Path, run_cli)
     assert info["arrays"]["data/robot0_eye_in_hand_image"]["chunks"] == [1, 128, 128, 3]
     assert info["filter_keys"] == {"train": 2, "valid": 1}
     rc, _, err = run_cli("import", "hdf5", sample_h5, out)
-    assert rc == 2 and err.strip() == f"s2: error: {out}: already exists; pass --force to replace it"
+    assert (
+        rc == 2 and err.strip() == f"s2: error: {out}: already exists; pass --force to replace it"
+    )
     rc, _, err = run_cli("inspect", tmp_path)
     assert rc == 2 and "not a zarr store" in err
 
 
 def test_cli_exit_status_without_traceback(tmp_path: Path) -> None:
     src = REALDATA / "hdf5" / "robosuite_v1.4_Lift_demo.hdf5"
-    res = subprocess.run([sys.executable, "-m", "pipeline.cli", "import", "hdf5", str(src),
-                          str(tmp_path / "x.zarr")], capture_output=True, text=True)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pipeline.cli",
+            "import",
+            "hdf5",
+            str(src),
+            str(tmp_path / "x.zarr"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert res.returncode == 2
     assert "Traceback" not in res.stderr and len(res.stderr.strip().splitlines()) == 1
     assert "dataset_states_to_obs" in res.stderr
-    res = subprocess.run([sys.executable, "-m", "pipeline.cli", "--debug", "import", "hdf5",
-                          str(src), str(tmp_path / "x.zarr")], capture_output=True, text=True)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pipeline.cli",
+            "--debug",
+            "import",
+            "hdf5",
+            str(src),
+            str(tmp_path / "x.zarr"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert res.returncode == 2 and "Traceback" in res.stderr
 
 
@@ -238,5 +308,48 @@ def test_sample_is_deterministic_and_instances_differ(tmp_path: Path) -> None:
         assert json.loads(fa["data/demo_1"].attrs["ep_meta"])["lang"].startswith("scoop the rice")
         assert fa["data/demo_1/actions"].shape == (10, 12)
         assert sorted(fa["data/demo_1/obs"]) == [
-            "robot0_agentview_left_image", "robot0_agentview_right_image", "robot0_eef_pos",
-            "robot0_eef_quat", "robot0_eye_in_hand_image", "robot0_gripper_qpos"]
+            "robot0_agentview_left_image",
+            "robot0_agentview_right_image",
+            "robot0_eef_pos",
+            "robot0_eef_quat",
+            "robot0_eye_in_hand_image",
+            "robot0_gripper_qpos",
+        ]
+
+
+def test_robocasa_extras_are_ignored_and_obs_action_clash(tmp_path: Path) -> None:
+    """A file like RoboCasa's own: states, next_obs, action_dict, rich ep_meta, 84 px cameras."""
+    rng = np.random.default_rng(6)
+    src = tmp_path / "robocasa.hdf5"
+    with h5py.File(src, "w") as f:
+        data = f.create_group("data")
+        data.attrs["env_args"] = json.dumps({"env_name": "PnPCounterToCab", "type": 1})
+        data.attrs["total"] = 9
+        for i, n in [(0, 4), (1, 5)]:
+            g = data.create_group(f"demo_{i}")
+            g.attrs["model_file"] = "<mujoco/>"
+            g.attrs["ep_meta"] = json.dumps({"lang": f"pick {i}", "layout_id": 3, "style_id": 1})
+            g.create_dataset("states", data=rng.normal(size=(n, 40)))
+            g.create_dataset("actions", data=rng.normal(size=(n, 12)))
+            g.create_dataset("action_dict/abs_pos", data=rng.normal(size=(n, 3)))
+            for grp in ("obs", "next_obs"):
+                g.create_dataset(
+                    f"{grp}/robot0_agentview_left_image",
+                    data=rng.integers(0, 256, (n, 84, 84, 3), dtype=np.uint8),
+                )
+                g.create_dataset(f"{grp}/robot0_base_to_eef_pos", data=rng.normal(size=(n, 3)))
+    out = tmp_path / "rc.zarr"
+    import_hdf5(src, out)
+    store = Store(out)
+    assert store.data_keys() == ["action", "robot0_agentview_left_image", "robot0_base_to_eef_pos"]
+    assert store.array("robot0_agentview_left_image").shape == (9, 84, 84, 3)
+    assert store.meta_strings(schema.EPISODE_INSTRUCTION) == ["pick 0", "pick 1"]
+    assert store.attrs["source"]["env_args"]["env_name"] == "PnPCounterToCab"
+
+    clash = random_demo(rng, 3)
+    clash["obs"]["action"] = rng.normal(size=(3, 7))
+    _expect(
+        write_robomimic(tmp_path / "clash.hdf5", {"demo_1": clash}),
+        tmp_path,
+        "obs/action would clash",
+    )

@@ -28,7 +28,7 @@ from pipeline.sources import scene
 from pipeline.store import StoreWriter
 
 DEMO_RE = re.compile(r"demo_(\d+)")
-BLOCK_BYTES = 32 * 2**20  # read this much of one dataset at a time
+BLOCK_BYTES = 8 * 2**20  # read this much of a compressed dataset at a time
 STATES_TO_OBS = (
     "observations must be extracted first, e.g. with robomimic's "
     "scripts/dataset_states_to_obs.py or RoboCasa's scripts/dataset_states_to_obs.py"
@@ -153,6 +153,11 @@ def _plan(
     image_keys = [k for k in obs_keys if k.endswith("_image")]
     cams = _select(src, "camera", cameras, image_keys, obs_keys)
     low = _select(src, "low-dim", lowdim, [k for k in obs_keys if k not in image_keys], obs_keys)
+    if "action" in cams + low:
+        raise SourceError(
+            f"{src}: obs/action would clash with the actions in data/action; "
+            "leave it out with --lowdim"
+        )
     if not cams and not low:
         raise SourceError(f"{src}: {demos[0]}/obs has no datasets to import")
     shapes: dict[str, tuple[tuple[int, ...], np.dtype]] = {}
