@@ -75,18 +75,22 @@ class BagSourceConfig:
 
     kind: Literal["bags"]
     path: str
-    fps: float
-    image_topic: str
-    state_topic: str | None = None
-    action_topic: str | None = None
-    state_field: str | None = None  # e.g. position, velocity, linear+angular; None: by type
+    fps: float  # output rate: frames are taken on a fixed grid at this rate
+    image_topic: str  # sensor_msgs Image or CompressedImage -> data/<image_key>
+    state_topic: str | None = None  # -> data/state; None: no state array
+    action_topic: str | None = None  # -> data/action; required to import (schema v1 needs it)
+    image_key: str = "eye_in_hand_image"
+    # Fields that make a vector: '+'-joined paths, e.g. "position", "position+velocity"
+    # (JointState, ordered by joint name), "linear+angular" (Twist[Stamped]),
+    # "position+orientation" (Pose[Stamped]), "data" (Float64MultiArray). None: by type.
+    state_field: str | None = None
     action_field: str | None = None
     joint_names: list[str] | None = None  # JointState order; None: as in the first message
     size: str | None = None  # output image size "HxW"; None: as recorded
-    clock: Literal["header", "log"] = "header"
+    clock: Literal["header", "log"] = "header"  # align on header stamps or on log time
     tolerance: float = 0.5  # seconds a stream may be stale at a grid time
     on_gap: Literal["drop", "fail"] = "drop"
-    on_bad_stamp: Literal["log", "fail"] = "log"
+    on_bad_stamp: Literal["log", "fail"] = "log"  # invalid header stamps: use log time, or fail
 
 
 SourceConfig = Hdf5SourceConfig | BagSourceConfig

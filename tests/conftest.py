@@ -26,9 +26,14 @@ def sample_h5(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-def write_robomimic(path: Path, demos: dict[str, dict[str, Any]], *, masks: dict[str, list[str]]
-                    | None = None, env_args: dict[str, Any] | None = None,
-                    compression: str | None = None) -> Path:
+def write_robomimic(
+    path: Path,
+    demos: dict[str, dict[str, Any]],
+    *,
+    masks: dict[str, list[str]] | None = None,
+    env_args: dict[str, Any] | None = None,
+    compression: str | None = None,
+) -> Path:
     """Write a robomimic-schema file: demos[name] = {"obs": {key: array}, "actions": array,
     "lang": optional instruction}."""
     with h5py.File(path, "w") as f:
@@ -48,8 +53,14 @@ def write_robomimic(path: Path, demos: dict[str, dict[str, Any]], *, masks: dict
     return path
 
 
-def random_demo(rng: np.random.Generator, n: int, *, cams: tuple[str, ...] = ("agentview_image",),
-                size: int = 8, lang: str | None = None) -> dict[str, Any]:
+def random_demo(
+    rng: np.random.Generator,
+    n: int,
+    *,
+    cams: tuple[str, ...] = ("agentview_image",),
+    size: int = 8,
+    lang: str | None = None,
+) -> dict[str, Any]:
     demo: dict[str, Any] = {
         "obs": {c: rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8) for c in cams},
         "actions": rng.normal(size=(n, 7)),

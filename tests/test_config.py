@@ -19,37 +19,60 @@ def test_repository_params_are_valid() -> None:
 
 
 def test_kinds_select_their_section() -> None:
-    p = parse_params({"sources": {
-        "a": {"kind": "hdf5", "path": "a.hdf5", "cameras": ["x_image"]},
-        "b": {"kind": "bags", "path": "bags/", "fps": 10, "image_topic": "/cam"},
-    }})
+    p = parse_params(
+        {
+            "sources": {
+                "a": {"kind": "hdf5", "path": "a.hdf5", "cameras": ["x_image"]},
+                "b": {"kind": "bags", "path": "bags/", "fps": 10, "image_topic": "/cam"},
+            }
+        }
+    )
     a, b = p.sources["a"], p.sources["b"]
     assert isinstance(a, Hdf5SourceConfig) and a.cameras == ["x_image"]
     assert isinstance(b, BagSourceConfig) and b.fps == 10.0
 
 
-@pytest.mark.parametrize(("data", "message"), [
-    ({"sources": {"a": {"kind": "hdf5", "path": "x", "camras": []}}},
-     "unknown key sources.a.camras"),
-    ({"sourcse": {}}, "unknown key sourcse"),
-    ({"sources": {"a": {"kind": "hdf5"}}}, "missing required key sources.a.path"),
-    ({"sources": {"a": {"path": "x"}}}, "sources.a needs a 'kind' key"),
-    ({"sources": {"a": {"kind": "zip", "path": "x"}}}, "sources.a.kind is 'zip'; allowed"),
-    ({"depth": {"batch_size": "8"}}, "depth.batch_size must be int, got '8'"),
-    ({"depth": {"normalize": "global"}}, "depth.normalize is 'global'; allowed: 'frame'"),
-    ({"segment": {"box_threshold": True}}, "segment.box_threshold must be a number"),
-    ({"sources": {"a": {"kind": "hdf5", "path": "x", "cameras": "cam"}}},
-     "sources.a.cameras must be a list"),
-    ({"sources": {"../up": {"kind": "hdf5", "path": "x"}}}, "sources name '../up' is not allowed"),
-    ({"sources": {"Rice": {"kind": "hdf5", "path": "x"}}}, "sources name 'Rice' is not allowed"),
-    ({"variants": {"v": {"source": "nope", "prompt": "rice."}}},
-     "variants.v.source is 'nope', which is not in sources"),
-    ({"sources": {"s": {"kind": "hdf5", "path": "x"}},
-      "variants": {"v": {"source": "s", "prompt": "rice."}},
-      "experiments": {"e": {"variant": "v", "eval_on": ["w"]}}},
-     "experiments.e.eval_on names 'w'"),
-    ([1, 2], "must be a mapping"),
-])
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        (
+            {"sources": {"a": {"kind": "hdf5", "path": "x", "camras": []}}},
+            "unknown key sources.a.camras",
+        ),
+        ({"sourcse": {}}, "unknown key sourcse"),
+        ({"sources": {"a": {"kind": "hdf5"}}}, "missing required key sources.a.path"),
+        ({"sources": {"a": {"path": "x"}}}, "sources.a needs a 'kind' key"),
+        ({"sources": {"a": {"kind": "zip", "path": "x"}}}, "sources.a.kind is 'zip'; allowed"),
+        ({"depth": {"batch_size": "8"}}, "depth.batch_size must be int, got '8'"),
+        ({"depth": {"normalize": "global"}}, "depth.normalize is 'global'; allowed: 'frame'"),
+        ({"segment": {"box_threshold": True}}, "segment.box_threshold must be a number"),
+        (
+            {"sources": {"a": {"kind": "hdf5", "path": "x", "cameras": "cam"}}},
+            "sources.a.cameras must be a list",
+        ),
+        (
+            {"sources": {"../up": {"kind": "hdf5", "path": "x"}}},
+            "sources name '../up' is not allowed",
+        ),
+        (
+            {"sources": {"Rice": {"kind": "hdf5", "path": "x"}}},
+            "sources name 'Rice' is not allowed",
+        ),
+        (
+            {"variants": {"v": {"source": "nope", "prompt": "rice."}}},
+            "variants.v.source is 'nope', which is not in sources",
+        ),
+        (
+            {
+                "sources": {"s": {"kind": "hdf5", "path": "x"}},
+                "variants": {"v": {"source": "s", "prompt": "rice."}},
+                "experiments": {"e": {"variant": "v", "eval_on": ["w"]}},
+            },
+            "experiments.e.eval_on names 'w'",
+        ),
+        ([1, 2], "must be a mapping"),
+    ],
+)
 def test_mistakes_name_the_key(data: object, message: str) -> None:
     with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(".", r"\.")):
         parse_params(data)

@@ -54,12 +54,17 @@ def test_repro_imports_then_does_nothing(dvc_repo: Path, tmp_path: Path) -> None
     assert store.n_episodes == 3 and store.n_frames == 30
     # The stage's store equals a direct import of the same file with the same selection.
     ref = tmp_path / "ref.zarr"
-    import_hdf5(dvc_repo / "data/raw/scoop_rice.hdf5", ref,
-                cameras=["robot0_eye_in_hand_image", "robot0_agentview_left_image"])
+    import_hdf5(
+        dvc_repo / "data/raw/scoop_rice.hdf5",
+        ref,
+        cameras=["robot0_eye_in_hand_image", "robot0_agentview_left_image"],
+    )
     for key in ("robot0_eye_in_hand_image", "action", "robot0_eef_pos"):
         np.testing.assert_array_equal(store.array(key)[:], Store(ref).array(key)[:])
-    assert store.attrs["params"]["cameras"] == ["robot0_eye_in_hand_image",
-                                                "robot0_agentview_left_image"]
+    assert store.attrs["params"]["cameras"] == [
+        "robot0_eye_in_hand_image",
+        "robot0_agentview_left_image",
+    ]
     lock = (dvc_repo / "dvc.lock").read_text()
     again = _run(dvc_repo, sys.executable, "-m", "dvc", "repro")
     assert "Running stage" not in again.stdout
@@ -84,7 +89,9 @@ def test_stage_error_is_one_clear_line(dvc_repo: Path) -> None:
     (dvc_repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     res = _run(dvc_repo, sys.executable, "-m", "dvc", "repro", "import@scoop_rice", check=False)
     assert res.returncode != 0
-    assert ("import@scoop_rice: error: data/raw/scoop_rice.hdf5: camera key 'robot0_wrist_image' "
-            "is not in obs") in res.stderr
+    assert (
+        "import@scoop_rice: error: data/raw/scoop_rice.hdf5: camera key 'robot0_wrist_image' "
+        "is not in obs"
+    ) in res.stderr
     assert "Traceback" not in res.stderr
     assert not (dvc_repo / "data/imported/scoop_rice.zarr").exists()

@@ -14,7 +14,9 @@ from pipeline.errors import StoreError
 from pipeline.store import Store, StoreWriter
 
 
-def _write(path: Path, episodes: list[int], *, force: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def _write(
+    path: Path, episodes: list[int], *, force: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(len(episodes))
     total = sum(episodes)
     img = rng.integers(0, 256, (total, 6, 5, 3), dtype=np.uint8)

@@ -166,7 +166,8 @@ def _plan(
         shapes[key] = (tuple(ds.shape[1:]), ds.dtype)
         if key in cams and (len(ds.shape) != 4 or ds.shape[-1] != 3 or ds.dtype != np.uint8):
             raise SourceError(
-                f"{src}: camera {key} in {demos[0]} is {ds.dtype} {ds.shape}; expected (T,H,W,3) uint8"
+                f"{src}: camera {key} in {demos[0]} is {ds.dtype} {ds.shape}; "
+                "expected (T,H,W,3) uint8"
             )
     action_shape: tuple[int, ...] | None = None
     lengths, instructions = [], []
