@@ -12,10 +12,19 @@ import numpy as np
 import pytest
 
 from pipeline.cli import main
+from pipeline.models.tiny import write_tiny_models
 from pipeline.sources.hdf5 import write_sample_hdf5
 
 REPO = Path(__file__).resolve().parents[1]
 REALDATA = REPO.parent / "shared" / "realdata"
+
+
+@pytest.fixture(scope="session")
+def tiny(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Tiny random models of the three real classes (`s2 models tiny`), built once per run."""
+    out = tmp_path_factory.mktemp("models")
+    write_tiny_models(out)
+    return out
 
 
 @pytest.fixture(scope="session")

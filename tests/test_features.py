@@ -14,17 +14,9 @@ from PIL import Image
 from pipeline.cli import main
 from pipeline.config import DepthConfig, ModelsConfig, SegmentConfig
 from pipeline.features import SpatialSemanticEncoder, fuse_masks, normalize_depth
-from pipeline.models.tiny import write_tiny_models
 from pipeline.store import StoreWriter
 
 PROMPT = "Rice. Bowl"
-
-
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("models")
-    write_tiny_models(out)
-    return out
 
 
 @pytest.fixture(scope="module")

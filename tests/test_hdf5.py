@@ -261,36 +261,25 @@ def test_cli_import_inspect_and_errors(sample_h5: Path, tmp_path: Path, run_cli)
 
 def test_cli_exit_status_without_traceback(tmp_path: Path) -> None:
     src = REALDATA / "hdf5" / "robosuite_v1.4_Lift_demo.hdf5"
-    res = subprocess.run(
-        [
+
+    def s2(*flags: str) -> subprocess.CompletedProcess[str]:
+        cmd = [
             sys.executable,
             "-m",
             "pipeline.cli",
+            *flags,
             "import",
             "hdf5",
             str(src),
             str(tmp_path / "x.zarr"),
-        ],
-        capture_output=True,
-        text=True,
-    )
+        ]
+        return subprocess.run(cmd, capture_output=True, text=True)
+
+    res = s2()
     assert res.returncode == 2
     assert "Traceback" not in res.stderr and len(res.stderr.strip().splitlines()) == 1
     assert "dataset_states_to_obs" in res.stderr
-    res = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pipeline.cli",
-            "--debug",
-            "import",
-            "hdf5",
-            str(src),
-            str(tmp_path / "x.zarr"),
-        ],
-        capture_output=True,
-        text=True,
-    )
+    res = s2("--debug")
     assert res.returncode == 2 and "Traceback" in res.stderr
 
 

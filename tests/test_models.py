@@ -29,13 +29,6 @@ PROMPT = "rice. bowl."
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("models")
-    write_tiny_models(out)
-    return out
-
-
-@pytest.fixture(scope="module")
 def models(tiny: Path) -> ModelsConfig:
     return ModelsConfig(dir=str(tiny))
 
