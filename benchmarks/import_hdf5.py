@@ -51,11 +51,12 @@ def plain_read(path: Path) -> int:
 
 
 def peak_rss_mb(src: Path, out: Path) -> float:
-    """Peak RSS of an import in a fresh process (ru_maxrss of that child alone)."""
+    """Peak RSS of an import in a fresh process: VmHWM, the high-water mark of that process's
+    own memory (ru_maxrss would carry over this parent's peak through fork and exec)."""
     code = (
-        "import resource, sys; from pipeline.sources.hdf5 import import_hdf5; "
+        "import sys; from pipeline.sources.hdf5 import import_hdf5; "
         "import_hdf5(sys.argv[1], sys.argv[2], force=True); "
-        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
+        "print([l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1])"
     )
     res = subprocess.run(
         [sys.executable, "-c", code, str(src), str(out)], check=True, capture_output=True, text=True
