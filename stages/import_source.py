@@ -30,8 +30,16 @@ def run(source: str, out: Path, params_file: Path) -> None:
     else:
         from pipeline.sources.hdf5 import import_hdf5
 
-        import_hdf5(cfg.path, out, cameras=cfg.cameras, lowdim=cfg.lowdim,
-                    filter_key=cfg.filter_key, force=True, progress=True, params=to_dict(cfg))
+        import_hdf5(
+            cfg.path,
+            out,
+            cameras=cfg.cameras,
+            lowdim=cfg.lowdim,
+            filter_key=cfg.filter_key,
+            force=True,
+            progress=True,
+            params=to_dict(cfg),
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
