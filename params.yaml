@@ -16,6 +16,14 @@ sources:                # one import@<name> stage each -> data/imported/<name>.z
     kind: hdf5
     path: data/raw/scoop_cereal.hdf5
     cameras: [robot0_eye_in_hand_image, robot0_agentview_left_image]
+  scoop_bags:           # teleoperation bags, one per episode, resampled to a fixed rate
+    kind: bags
+    path: data/raw/scoop_bags
+    fps: 10
+    image_topic: /camera/color/image_raw
+    image_key: robot0_eye_in_hand_image
+    state_topic: /franka/joint_states
+    action_topic: /servo/ee_velocity_cmd
 
 depth: {normalize: frame, batch_size: 8}
 segment: {box_threshold: 0.35, text_threshold: 0.25, fuse: max, batch_size: 8}

@@ -11,6 +11,7 @@ mkdir -p data/raw
 # Samples are deterministic (fixed seeds); they stand in for your own recordings (see README).
 [ -f data/raw/scoop_rice.hdf5 ] || s2 sample hdf5 data/raw/scoop_rice.hdf5 --instance rice --demos 8 --seed 1
 [ -f data/raw/scoop_cereal.hdf5 ] || s2 sample hdf5 data/raw/scoop_cereal.hdf5 --instance cereal --demos 8 --seed 2
+[ -d data/raw/scoop_bags ] || s2 sample bags data/raw/scoop_bags --instance rice --seed 3
 # Randomly initialised models of the real architectures: the demo runs offline, and says that
 # its masks and depth are not meaningful. Real weights: `s2 models download` (see README).
 [ -f models/tiny/detector/config.json ] || s2 models tiny models/tiny
