@@ -6,12 +6,14 @@ Writes a RoboCasa-layout sample (50 demos x 200 frames, three 128x128 cameras, u
 and gzip-compressed), reads every imported dataset with h5py into memory, imports the file,
 alternating twice and keeping the best of each. Peak RSS is measured in a fresh process for the
 file and for one four times as long. Ratios are printed last; goals: import/read <= 1.5, RSS of
-the 4x file within 1.2x of the 1x file.
+the 4x file within 1.2x of the 1x file. Every import, timed or measured for RSS, starts with a
+fresh (cold) digest cache ($S2_CACHE_DIR), so it hashes the whole file as a first import does.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import subprocess
 import sys
@@ -50,6 +52,11 @@ def plain_read(path: Path) -> int:
     return total
 
 
+def cold_cache(work: Path) -> str:
+    """A fresh digest cache ($S2_CACHE_DIR) for one import, so it hashes every byte."""
+    return tempfile.mkdtemp(prefix="digests-", dir=work)
+
+
 def peak_rss_mb(src: Path, out: Path) -> float:
     """Peak RSS of an import in a fresh process: VmHWM, the high-water mark of that process's
     own memory (ru_maxrss would carry over this parent's peak through fork and exec)."""
@@ -59,7 +66,11 @@ def peak_rss_mb(src: Path, out: Path) -> float:
         "print([l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1])"
     )
     res = subprocess.run(
-        [sys.executable, "-c", code, str(src), str(out)], check=True, capture_output=True, text=True
+        [sys.executable, "-c", code, str(src), str(out)],
+        check=True,
+        capture_output=True,
+        text=True,
+        env={**os.environ, "S2_CACHE_DIR": cold_cache(out.parent)},
     )
     return int(res.stdout.split()[-1]) / 1024
 
@@ -72,6 +83,7 @@ def time_pair(path: Path, out: Path) -> tuple[float, float, int]:
         t = time.perf_counter()
         nbytes = plain_read(path)
         best_read = min(best_read, time.perf_counter() - t)
+        os.environ["S2_CACHE_DIR"] = cold_cache(out.parent)
         t = time.perf_counter()
         import_hdf5(path, out, force=True)
         best_import = min(best_import, time.perf_counter() - t)
@@ -101,7 +113,7 @@ def main() -> None:
             read_s, import_s, nbytes = time_pair(src, work / f"{label}.zarr")
             print(
                 f"[{label}] plain h5py read {read_s:.2f} s ({nbytes / 2**20 / read_s:.0f} MiB/s), "
-                f"import {import_s:.2f} s"
+                f"import {import_s:.2f} s (cold digest cache)"
             )
             results[label] = import_s / read_s
         src = work / "sample_uncompressed.hdf5"
@@ -111,10 +123,10 @@ def main() -> None:
         rss4 = peak_rss_mb(long, work / "rss4.zarr")
         print(
             f"peak RSS: {args.demos * args.frames} frames {rss1:.0f} MiB, "
-            f"{4 * args.demos * args.frames} frames {rss4:.0f} MiB"
+            f"{4 * args.demos * args.frames} frames {rss4:.0f} MiB (cold digest cache)"
         )
-        print(f"RATIO import/plain-read uncompressed: {results['uncompressed']:.2f} (goal <= 1.5)")
-        print(f"RATIO import/plain-read gzip: {results['gzip']:.2f} (goal <= 1.5)")
+        for label, ratio in results.items():
+            print(f"RATIO import/plain-read {label}: {ratio:.2f} (cold digest cache; goal <= 1.5)")
         print(f"RATIO peak RSS 4x/1x: {rss4 / rss1:.2f} (goal <= 1.2)")
     finally:
         if args.workdir is None:

@@ -21,6 +21,7 @@ import numpy as np
 from pipeline import __version__
 from pipeline.errors import S2Error
 
+ATTR_WIDTH = 160  # inspect's text output cuts long attribute values to this many characters
 Groups = dict[str, Any]  # "top" -> top-level subparsers, "import"/"sample" -> their subparsers
 
 
@@ -160,9 +161,12 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
             f"  {name:<{width}}  {tuple(a['shape'])!s:<22} {a['dtype']:<8} "
             f"chunks {tuple(a['chunks'])}{shards}"
         )
-    print("  attributes:")
+    print("  attributes (--json for all of them):")
     for key, value in info["attributes"].items():
-        print(f"    {key}: {json.dumps(value)}")
+        text = json.dumps(value)
+        if len(text) > ATTR_WIDTH:  # e.g. a per-episode import report
+            text = text[: ATTR_WIDTH - 3] + "..."
+        print(f"    {key}: {text}")
     return 0
 
 

@@ -1,4 +1,5 @@
-"""Shared fixtures: small sample files, a robomimic-file builder and an in-process CLI runner."""
+"""Shared fixtures: small sample files, a robomimic-file builder, an in-process CLI runner and a
+private digest cache per test."""
 
 from __future__ import annotations
 
@@ -17,6 +18,12 @@ from pipeline.sources.hdf5 import write_sample_hdf5
 
 REPO = Path(__file__).resolve().parents[1]
 REALDATA = REPO.parent / "shared" / "realdata"
+
+
+@pytest.fixture(autouse=True)
+def _private_digest_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Imports cache file digests (pipeline.sources.digest): keep each test's cache its own."""
+    monkeypatch.setenv("S2_CACHE_DIR", str(tmp_path / "cache"))
 
 
 @pytest.fixture(scope="session")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 import subprocess
@@ -14,6 +15,7 @@ import pytest
 
 from pipeline import schema
 from pipeline.errors import SourceError, StoreError
+from pipeline.sources import digest
 from pipeline.sources.hdf5 import demo_order, import_hdf5, write_sample_hdf5
 from pipeline.store import Store
 from tests.conftest import REALDATA, random_demo, write_robomimic
@@ -60,6 +62,21 @@ def test_sample_imports_exactly(sample_h5: Path, tmp_path: Path) -> None:
     assert store.attrs["schema"] == "imported" and store.attrs["schema_version"] == 1
     img = store.array("robot0_eye_in_hand_image")
     assert img.chunks == (1, 128, 128, 3) and img.shards is not None
+
+
+def test_source_sha256_is_the_files_and_cached(
+    sample_h5: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import_hdf5(sample_h5, tmp_path / "a.zarr")
+    want = hashlib.sha256(sample_h5.read_bytes()).hexdigest()  # what `sha256sum` prints
+    assert Store(tmp_path / "a.zarr").attrs["source"]["sha256"] == want
+
+    def no_child(*args: object, **kwargs: object) -> None:
+        raise AssertionError("hashed again")
+
+    monkeypatch.setattr(digest.subprocess, "Popen", no_child)
+    import_hdf5(sample_h5, tmp_path / "b.zarr", lowdim=[])
+    assert Store(tmp_path / "b.zarr").attrs["source"]["sha256"] == want
 
 
 def test_numbering_gaps_and_order(tmp_path: Path) -> None:

@@ -28,8 +28,10 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from pipeline import cli
 from pipeline.config import BagSourceConfig, parse_params
 from pipeline.errors import ConfigError, SourceError, StoreError
-from pipeline.sources import bag_sample, rosbag
-from pipeline.sources.rosbag import Aligner, bag_info, decode_image, find_bags, import_bags
+from pipeline.sources import bag_sample, digest, rosbag
+from pipeline.sources.bag_files import find_bags
+from pipeline.sources.resample import Aligner
+from pipeline.sources.rosbag import bag_info, decode_image, import_bags
 from pipeline.sources.scene import scoop_episode
 from pipeline.store import Store
 
@@ -39,11 +41,6 @@ NS = 1_000_000_000
 T0 = 1_600_000_000 * NS
 JOINTS = [f"j{i}" for i in range(7)]
 IMAGE, STATE, ACTION = "/cam/image", "/arm/joint_states", "/arm/cmd"
-
-
-@pytest.fixture(autouse=True)
-def _private_digest_cache(tmp_path, monkeypatch):
-    monkeypatch.setenv("S2_CACHE_DIR", str(tmp_path / "cache"))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -380,7 +377,7 @@ def test_digests_are_cached_until_a_file_changes(tmp_path, monkeypatch):
     def no_child(*args, **kwargs):
         raise AssertionError("hashed again")
 
-    monkeypatch.setattr(rosbag.subprocess, "Popen", no_child)
+    monkeypatch.setattr(digest.subprocess, "Popen", no_child)
     assert import_bags([bag], tmp_path / "o.zarr", cfg(fps=5), force=True).sha256 == first
     monkeypatch.undo()
     monkeypatch.setenv("S2_CACHE_DIR", str(tmp_path / "cache"))

@@ -24,7 +24,7 @@ from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
 from pipeline.errors import StoreError
-from pipeline.sources.rosbag import find_bags
+from pipeline.sources.bag_files import find_bags
 from pipeline.sources.scene import FPS, scoop_episode
 
 IMAGE_TOPIC = "/camera/color/image_raw"

@@ -9,11 +9,10 @@ images are then streamed in blocks, so memory stays bounded whatever the file's 
 
 from __future__ import annotations
 
-import hashlib
+import contextlib
 import json
 import re
-import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,6 +24,7 @@ from tqdm import tqdm
 from pipeline import schema
 from pipeline.errors import SourceError, StoreError
 from pipeline.sources import scene
+from pipeline.sources.digest import BackgroundDigests
 from pipeline.store import StoreWriter
 
 DEMO_RE = re.compile(r"demo_(\d+)")
@@ -219,27 +219,6 @@ def _plan(
     return _Plan(demos, lengths, cams, low, shapes, action_shape, instructions, filters, env_args)
 
 
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        while block := f.read(8 * 2**20):
-            h.update(block)
-    return h.hexdigest()
-
-
-def _in_background(fn: Callable[[], str]) -> Callable[[], str]:
-    """Run `fn` in a thread (hashing overlaps the import); the returned call waits for it."""
-    result: list[str] = []
-    thread = threading.Thread(target=lambda: result.append(fn()), daemon=True)
-    thread.start()
-
-    def wait() -> str:
-        thread.join()
-        return result[0]
-
-    return wait
-
-
 def _copy(writer: StoreWriter, name: str, ds: h5py.Dataset, dtype: np.dtype) -> None:
     """Stream one dataset into the store: HDF5 reads (and casts) straight into shard buffers."""
     if ds.dtype == dtype and ds.compression is None:
@@ -277,8 +256,7 @@ def import_hdf5(
     src, out = Path(src), Path(out)
     if out.exists() and not force:
         raise StoreError(f"{out}: already exists; pass --force to replace it")
-    digest = _in_background(lambda: file_sha256(src)) if src.is_file() else None
-    with _open(src) as f:
+    with _open(src) as f, contextlib.closing(BackgroundDigests([src], str(src))) as digest:
         plan = _plan(src, f, cameras, lowdim, filter_key)
         data = f["data"]
         report = Hdf5ImportReport(cameras=plan.cameras, lowdim=plan.lowdim)
@@ -320,7 +298,7 @@ def import_hdf5(
                 schema.ATTR_SOURCE: {
                     "kind": "hdf5",
                     "path": str(src),
-                    "sha256": digest() if digest else None,
+                    "sha256": digest.digests()[src.resolve()],
                     "env_args": plan.env_args,
                     "synthetic": bool(f.attrs.get("synthetic", False)),
                 },

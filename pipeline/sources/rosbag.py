@@ -11,33 +11,28 @@ frames that use them, so memory follows the output frame size, not the bag.
 ROS2 bags are read from their storage files, not through metadata.yaml: rosbags matches the
 metadata's topics to the database's by QoS profile and silently yields no messages when the two
 disagree (the rosbag2 talker test bag does), and bare files have no metadata anyway.
+
+What needs no rosbags lives beside this module: finding bags and staging their files in
+bag_files, the fixed-rate grid in resample, the files' hashing and its cache in digest.
 """
 
 from __future__ import annotations
 
 import contextlib
-import hashlib
-import json
 import logging
 import math
-import os
 import re
-import shutil
-import sqlite3
 import struct
-import subprocess
-import sys
 import tempfile
-from collections import Counter, deque
+from collections import Counter
 from collections.abc import Callable, Generator, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from operator import attrgetter
-from pathlib import Path, PurePath
+from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
-import yaml
 from backports import zstd
 from rosbags.highlevel import AnyReader
 from rosbags.image import ImageError, compressed_image_to_cvimage, message_to_cvimage
@@ -53,6 +48,9 @@ from tqdm import tqdm
 from pipeline import schema
 from pipeline.config import BagSourceConfig
 from pipeline.errors import ConfigError, S2Error, SourceError, StoreError
+from pipeline.sources.bag_files import Bag, Stager, find_bags
+from pipeline.sources.digest import BackgroundDigests, combined_sha256
+from pipeline.sources.resample import Aligner, GapError
 from pipeline.store import StoreWriter
 
 log = logging.getLogger(__name__)
@@ -75,189 +73,12 @@ NUMERIC = frozenset(
     + [f"{s}int{n}" for s in ("", "u") for n in (8, 16, 32, 64)]
 )
 HEADER = "std_msgs/msg/Header"
-STORAGE_SUFFIXES = (".db3", ".mcap")
 ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"  # CDR payloads start with 0x00: never mistaken for zstd
 OPTION = {"image": "image_topic", "state": "state_topic", "action": "action_topic"}
 
 
 # ---------------------------------------------------------------------------------------------
-# Finding bags
-
-
-@dataclass(frozen=True)
-class Bag:
-    """One recording, one episode."""
-
-    path: Path  # the .bag file, the ROS2 folder or the bare storage file
-    name: str  # episode name: the file or folder name without its suffix
-    ros2: bool
-    storage: tuple[Path, ...]  # what rosbags opens (ROS2: .db3 / .mcap files, maybe .zstd)
-    note: str | None = None  # why it is read in an unusual way
-
-    @property
-    def files(self) -> list[Path]:
-        """Every file whose bytes make the bag: what the provenance hash covers."""
-        if self.path.is_dir():
-            return sorted(p for p in self.path.iterdir() if p.is_file())
-        return [self.path]
-
-    @property
-    def format(self) -> str:
-        if not self.ros2:
-            return "ros1"
-        kinds = {"mcap" if ".mcap" in p.name else "sqlite3" for p in self.storage}
-        return "ros2 " + "+".join(sorted(kinds))
-
-
-def _natural(name: str) -> list[Any]:
-    """Sort key that puts episode_2 before episode_10."""
-    return [int(p) if p.isdigit() else p.lower() for p in re.split(r"(\d+)", name)]
-
-
-def _is_storage(path: Path) -> bool:
-    return path.is_file() and path.name.removesuffix(".zstd").endswith(STORAGE_SUFFIXES)
-
-
-def _stem(path: Path) -> str:
-    name = path.name.removesuffix(".zstd")
-    for suffix in (".bag", *STORAGE_SUFFIXES):
-        name = name.removesuffix(suffix)
-    return name or path.name
-
-
-def find_bags(paths: Sequence[Path]) -> list[Bag]:
-    """Expand bag files, ROS2 bag folders and source folders into bags in natural name order.
-
-    A folder with metadata.yaml is one ROS2 bag; any other folder is a source folder whose
-    `.bag` files, ROS2 bag folders and bare `.db3` / `.mcap` files are one episode each (a
-    sub-folder without metadata.yaml but with storage files counts as one bag read directly).
-    All bags are sorted together, so a shell glob gives the same order as its folder; names
-    that occur in two folders get the folder's name as a prefix.
-    """
-    bags: list[Bag] = []
-    for path in map(Path, paths):
-        if not path.exists():
-            raise SourceError(f"{path}: not found")
-        if path.is_dir() and not (path / "metadata.yaml").is_file():
-            found = [b for child in sorted(path.iterdir()) if (b := _as_bag(child, nested=True))]
-            if not found:
-                raise SourceError(
-                    f"{path}: no bags in this folder (looked for .bag files, ROS 2 bag folders "
-                    "with metadata.yaml, and .db3 / .mcap files)"
-                )
-            bags += found
-        elif bag := _as_bag(path, nested=False):
-            bags.append(bag)
-        else:
-            raise SourceError(
-                f"{path}: not a bag; expected a ROS 1 .bag file, a ROS 2 bag folder or a "
-                ".db3 / .mcap file"
-            )
-    if len({b.path.resolve() for b in bags}) < len(bags):
-        raise SourceError("the same bag is given twice; pass each bag or folder once")
-    counts = Counter(b.name for b in bags)  # same names from two folders: add the folder
-    bags = [
-        replace(b, name=f"{b.path.parent.name}/{b.name}") if counts[b.name] > 1 else b for b in bags
-    ]
-    return sorted(bags, key=lambda b: (_natural(b.name), str(b.path)))
-
-
-def _as_bag(path: Path, *, nested: bool) -> Bag | None:
-    if nested and path.name.startswith("."):
-        return None
-    if path.is_file():
-        if path.suffix == ".bag":
-            return Bag(path, _stem(path), ros2=False, storage=(path,))
-        return Bag(path, _stem(path), ros2=True, storage=(path,)) if _is_storage(path) else None
-    if (path / "metadata.yaml").is_file():
-        storage, note = _listed_storage(path)
-        return Bag(path, _stem(path), ros2=True, storage=storage, note=note)
-    if nested and (files := _storage_in(path)):
-        return Bag(path, _stem(path), True, files, "no metadata.yaml: read the storage files")
-    return None
-
-
-def _storage_in(folder: Path) -> tuple[Path, ...]:
-    return tuple(
-        sorted((p for p in folder.iterdir() if _is_storage(p)), key=lambda p: _natural(p.name))
-    )
-
-
-def _listed_storage(folder: Path) -> tuple[tuple[Path, ...], str | None]:
-    """The storage files metadata.yaml lists, or those in the folder if it lists none."""
-    try:
-        info = yaml.safe_load((folder / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
-        names = [PurePath(p).name for p in info.get("relative_file_paths") or []]
-    except (OSError, yaml.YAMLError, KeyError, TypeError, AttributeError) as exc:
-        names, why = [], f"metadata.yaml unreadable ({type(exc).__name__})"
-    else:
-        why = "metadata.yaml lists no files"
-    files = tuple(folder / n for n in names)
-    if missing := [p.name for p in files if not p.is_file()]:
-        raise SourceError(
-            f"{folder}: metadata.yaml lists {', '.join(missing)}, which is missing; copy the "
-            "whole bag folder"
-        )
-    if files:
-        return files, None
-    if files := _storage_in(folder):
-        return files, f"{why}: read the storage files"
-    raise SourceError(f"{folder}: a ROS 2 bag folder without .db3 or .mcap files")
-
-
-# ---------------------------------------------------------------------------------------------
 # Opening bags
-
-
-class _Stager:
-    """Makes storage files safe for rosbags, once per import: decompressed, WAL merged.
-
-    Plain files are read in place: rosbags opens SQLite with `immutable=1`, which is correct
-    for a database without a `-wal` file on any location, read-only ones included, and
-    ignores the data still in a `-wal` file; only then is a copy made and its WAL merged.
-    """
-
-    def __init__(self, root: Path) -> None:
-        self.root = root
-        self.done: dict[Path, list[Path]] = {}
-
-    def paths(self, bag: Bag) -> list[Path]:
-        if bag.path not in self.done:
-            tmp = self.root / str(len(self.done))
-            self.done[bag.path] = [self._stage(p, tmp) for p in bag.storage]
-        return self.done[bag.path]
-
-    def _stage(self, path: Path, tmp: Path) -> Path:
-        if path.name.endswith(".zstd"):  # rosbag2 'file' compression
-            tmp.mkdir(exist_ok=True)
-            dst = tmp / path.name.removesuffix(".zstd")
-            try:
-                with path.open("rb") as src, zstd.open(src, "rb") as z, dst.open("wb") as f:
-                    shutil.copyfileobj(z, f, 1 << 20)
-            except (OSError, zstd.ZstdError) as exc:
-                raise SourceError(f"{path}: cannot decompress: {exc}") from exc
-            return dst
-        wal = path.with_name(path.name + "-wal")
-        if path.suffix == ".db3" and wal.is_file() and wal.stat().st_size:
-            tmp.mkdir(exist_ok=True)
-            return _merge_wal(path, tmp / path.name)
-        return path
-
-
-def _merge_wal(path: Path, dst: Path) -> Path:
-    """Copy a SQLite database with its -wal file and fold the log into the copy."""
-    try:
-        shutil.copyfile(path, dst)
-        shutil.copyfile(path.with_name(path.name + "-wal"), dst.with_name(dst.name + "-wal"))
-        con = sqlite3.connect(dst)
-        try:
-            con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
-            con.execute("PRAGMA journal_mode=DELETE")
-        finally:
-            con.close()
-    except (OSError, sqlite3.Error) as exc:
-        raise SourceError(f"{path}: cannot merge its write-ahead log (-wal): {exc}") from exc
-    return dst
 
 
 _ROS2_STORE: Typestore | None = None
@@ -272,7 +93,7 @@ def _ros2_store() -> Typestore:
 
 
 @contextlib.contextmanager
-def _open(bag: Bag, stager: _Stager) -> Iterator[AnyReader]:
+def _open(bag: Bag, stager: Stager) -> Iterator[AnyReader]:
     paths = stager.paths(bag)
     try:
         reader = AnyReader(paths, default_typestore=_ros2_store() if bag.ros2 else None)
@@ -626,133 +447,6 @@ def _field(fields: list[Any], name: str) -> tuple[str, Any] | None:
 
 
 # ---------------------------------------------------------------------------------------------
-# Resampling
-
-
-class GapError(Exception):
-    """A grid frame whose stream `role` was `age` ns stale at grid time `t` (on_gap: fail)."""
-
-    def __init__(self, role: str, t: int, age: int) -> None:
-        super().__init__(role, t, age)
-        self.role, self.t, self.age = role, t, age
-
-
-class Aligner:
-    """Latest sample at or before each grid time, per stream, frames out in grid order.
-
-    Streams arrive interleaved in reading (log) order and each is assumed ordered on its own
-    clock. Grid time g is final for a stream once it has a sample after g, or once the reading
-    position has passed g by the stream's largest delay so far (log time - its clock) plus
-    `slack`: a stalled stream holds frames back for that long, never for the rest of the bag.
-    One sample per grid interval is kept, so memory is bounded by the streams' skew.
-    The grid runs from `t0` to the last sample of any stream; a run of stale frames is counted
-    (or raised) once a later valid frame or the end of the grid confirms it.
-    """
-
-    def __init__(
-        self,
-        roles: Sequence[str],
-        t0: int,
-        period: int,
-        tolerance: int,
-        *,
-        slack: int = 0,
-        fail_on_gap: bool = False,
-    ) -> None:
-        self.roles = list(roles)
-        self.t0, self.period, self.tol, self.slack = t0, period, tolerance, slack
-        self.fail_on_gap = fail_on_gap
-        self.hist: dict[str, deque[tuple[int, Any]]] = {r: deque() for r in self.roles}
-        self.seen: dict[str, int] = {}
-        self.delay: dict[str, int] = {}
-        self.k = 0  # next grid index to decide
-        self.frames = 0
-        self.dropped = 0
-        self.gap_start: int | None = None  # first index of the current run of stale frames
-        self.first_gap: GapError | None = None  # of the current run
-        self.any_gap: GapError | None = None  # the first ever, for messages
-        self.backwards: Counter[str] = Counter()
-        self.late: Counter[str] = Counter()
-
-    def grid(self, k: int) -> int:
-        return self.t0 + k * self.period
-
-    def _slots(self, t: int) -> int:
-        """How many grid times are at or before t."""
-        return 0 if t < self.t0 else (t - self.t0) // self.period + 1
-
-    def push(self, role: str, t: int, now: int, value: Any) -> list[tuple[int, dict[str, Any]]]:
-        """Add a sample at time t (read at log time `now`); return the frames it completes."""
-        hist = self.hist[role]
-        if hist and t < hist[-1][0]:
-            self.backwards[role] += 1
-            return []
-        if self.k and t <= self.grid(self.k - 1):
-            self.late[role] += 1
-        if hist and self._slots(t - 1) == self._slots(hist[-1][0] - 1):
-            hist[-1] = (t, value)  # no grid time in between: the older sample is never used
-        else:
-            hist.append((t, value))
-        self.seen[role] = t
-        self.delay[role] = max(self.delay.get(role, now - t), now - t)
-        return self._drain(now)
-
-    def finish(self) -> list[tuple[int, dict[str, Any]]]:
-        """All samples are in: decide the rest of the grid, up to the last sample."""
-        if len(self.seen) < len(self.roles):
-            return []
-        end = max(self.seen.values())
-        out = []
-        while self.grid(self.k) <= end:
-            out += self._decide(self.grid(self.k))
-        if self.gap_start is not None:  # gaps before the end are real; after it, no grid
-            self._confirm(min(self.k, self._slots(end)) - self.gap_start)
-        return out
-
-    def _drain(self, now: int) -> list[tuple[int, dict[str, Any]]]:
-        out: list[tuple[int, dict[str, Any]]] = []
-        if len(self.seen) < len(self.roles):
-            return out
-        while True:
-            g = self.grid(self.k)
-            for r in self.roles:
-                if g < self.seen[r] or g < now - self.delay[r] - self.slack:
-                    continue  # r has a later sample, or any still to come would be late
-                return out
-            out += self._decide(g)
-
-    def _decide(self, g: int) -> list[tuple[int, dict[str, Any]]]:
-        self.k += 1
-        values: dict[str, Any] = {}
-        stale: GapError | None = None
-        for r in self.roles:
-            hist = self.hist[r]
-            while len(hist) > 1 and hist[1][0] <= g:
-                hist.popleft()
-            if not hist or hist[0][0] > g:
-                return []  # a stream has nothing yet at g: before the grid really starts
-            t, values[r] = hist[0]
-            if stale is None and g - t > self.tol:
-                stale = GapError(r, g, g - t)
-        if stale is not None:
-            if self.gap_start is None:
-                self.gap_start, self.first_gap = self.k - 1, stale
-                self.any_gap = self.any_gap or stale
-            return []
-        if self.gap_start is not None:
-            self._confirm(self.k - 1 - self.gap_start)
-        self.frames += 1
-        return [(g, values)]
-
-    def _confirm(self, n: int) -> None:
-        if n > 0:
-            if self.fail_on_gap and self.first_gap is not None:
-                raise self.first_gap
-            self.dropped += n
-        self.gap_start = self.first_gap = None
-
-
-# ---------------------------------------------------------------------------------------------
 # Importing
 
 
@@ -1073,119 +767,6 @@ class _Sink:
         return img
 
 
-_HASH_CHILD = """
-import hashlib, sys
-buf = memoryview(bytearray(1 << 20))
-for name in sys.stdin.buffer.read().split(b"\\0"):
-    digest = hashlib.sha256()
-    with open(name, "rb") as f:
-        while n := f.readinto(buf):
-            digest.update(buf[:n])
-    print(digest.hexdigest(), flush=True)
-"""
-
-
-def combined_sha256(digests: Sequence[str]) -> str:
-    """One digest for many files: sha256 over their sha256 hex digests, in path order."""
-    return hashlib.sha256("".join(digests).encode()).hexdigest()
-
-
-class _Hasher:
-    """sha256 of every bag file, computed by a child process while the import runs.
-
-    Hashing costs about as much as reading the bag: a thread would mostly wait for the GIL
-    behind the import loop, a process runs on another core. Digests are cached by (size,
-    mtime, ctime, inode), as DVC caches its own, so re-importing the same bags with other
-    params does not hash them again.
-    """
-
-    def __init__(self, files: Sequence[Path]) -> None:
-        self.files = sorted({f.resolve() for f in files})
-        self.cache = _DigestCache()
-        self.known = {f: d for f in self.files if (d := self.cache.get(f))}
-        self.todo = [f for f in self.files if f not in self.known]
-        self.proc: subprocess.Popen[bytes] | None = None
-        if self.todo:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-c", _HASH_CHILD],
-                stdin=subprocess.PIPE,
-                stdout=subprocess.PIPE,
-                stderr=subprocess.PIPE,
-            )
-            assert self.proc.stdin is not None
-            self.proc.stdin.write(b"\0".join(os.fsencode(f) for f in self.todo))
-            self.proc.stdin.close()
-
-    def digests(self) -> dict[Path, str]:
-        """Every file's sha256 hex digest, by resolved path (waits for the child)."""
-        if self.proc is not None:
-            assert self.proc.stdout is not None and self.proc.stderr is not None
-            out, err = self.proc.stdout.read(), self.proc.stderr.read()
-            if self.proc.wait():
-                last = (err.decode(errors="replace").strip().splitlines() or ["killed"])[-1]
-                raise SourceError(f"cannot read a bag file to hash it: {last}")
-            computed = dict(zip(self.todo, out.decode().split(), strict=True))
-            self.cache.put(computed)
-            self.known.update(computed)
-            self.proc = None
-        return self.known
-
-    def stop(self) -> None:
-        """End the child if it still runs (the import failed)."""
-        if self.proc is not None:
-            self.proc.kill()
-            self.proc.wait()
-            for pipe in (self.proc.stdout, self.proc.stderr):
-                if pipe is not None:
-                    pipe.close()
-
-
-class _DigestCache:
-    """File digests keyed by path and (size, mtime, ctime, inode); a miss on any change.
-
-    Lives in $S2_CACHE_DIR, else $XDG_CACHE_HOME/s2-pipeline or ~/.cache/s2-pipeline; a
-    cache that cannot be read or written is simply not used.
-    """
-
-    MAX_ENTRIES = 20_000
-
-    def __init__(self) -> None:
-        root = os.environ.get("S2_CACHE_DIR") or Path(
-            os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache", "s2-pipeline"
-        )
-        self.path = Path(root) / "file-sha256.json"
-        self.entries = self._load()
-
-    def _load(self) -> dict[str, list[Any]]:
-        try:
-            data = json.loads(self.path.read_text())
-        except (OSError, ValueError):
-            return {}
-        return data if isinstance(data, dict) else {}
-
-    @staticmethod
-    def _key(path: Path) -> list[int]:
-        st = path.stat()
-        return [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino]
-
-    def get(self, path: Path) -> str | None:
-        entry = self.entries.get(str(path))
-        with contextlib.suppress(OSError):
-            if entry and entry[:4] == self._key(path):
-                return str(entry[4])
-        return None
-
-    def put(self, digests: dict[Path, str]) -> None:
-        with contextlib.suppress(OSError):
-            fresh = {str(p): [*self._key(p), d] for p, d in digests.items()}
-            self.entries.update(fresh)
-            keep = list({**self._load(), **fresh}.items())[-self.MAX_ENTRIES :]
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}")
-            tmp.write_text(json.dumps(dict(keep)))
-            os.replace(tmp, self.path)  # atomic: concurrent imports never see half a file
-
-
 def import_bags(
     paths: Sequence[Path],
     out: Path,
@@ -1206,19 +787,19 @@ def import_bags(
         raise StoreError(f"{out}: already exists; pass --force to replace it")
     bags = find_bags(paths)
     with tempfile.TemporaryDirectory(prefix="s2-bags-") as tmp:
-        stager = _Stager(Path(tmp))
+        stager = Stager(Path(tmp))
         probe = _vectors(cfg)
         grid = 0  # frames expected, for the progress bar
         for bag in bags:
             with _open(bag, stager) as reader:
                 _choose_clock(reader, bag, _streams(reader, bag, cfg, probe), cfg)
                 grid += round(max(0, reader.duration) / 1e9 * cfg.fps) + 1
-        hasher = _Hasher([f for bag in bags for f in bag.files])
+        hasher = BackgroundDigests([f for bag in bags for f in bag.files], "a bag file")
         bar = tqdm(total=grid, desc="import bags", unit="frame", disable=not progress)
         try:
             return _write(bags, out, cfg, stager, hasher, force=force, bar=bar)
         finally:
-            hasher.stop()
+            hasher.close()
             bar.close()
 
 
@@ -1233,8 +814,8 @@ def _write(
     bags: list[Bag],
     out: Path,
     cfg: BagSourceConfig,
-    stager: _Stager,
-    hasher: _Hasher,
+    stager: Stager,
+    hasher: BackgroundDigests,
     *,
     force: bool,
     bar: tqdm,
@@ -1299,7 +880,7 @@ def bag_info(paths: Sequence[Path]) -> list[dict[str, Any]]:
     """
     out = []
     with tempfile.TemporaryDirectory(prefix="s2-bags-") as tmp:
-        stager = _Stager(Path(tmp))
+        stager = Stager(Path(tmp))
         for bag in find_bags(paths):
             try:
                 with _open(bag, stager) as reader:
