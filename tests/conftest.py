@@ -4,6 +4,7 @@ private digest cache per test."""
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -17,7 +18,11 @@ from pipeline.models.tiny import write_tiny_models
 from pipeline.sources.hdf5 import write_sample_hdf5
 
 REPO = Path(__file__).resolve().parents[1]
-REALDATA = REPO.parent / "shared" / "realdata"
+# Real third-party files (see PROVENANCE.md there); CI lays shared/ beside the checkout.
+REALDATA = Path(os.environ.get("S2_REALDATA", REPO.parent / "shared" / "realdata"))
+needs_realdata = pytest.mark.skipif(
+    not REALDATA.is_dir(), reason=f"{REALDATA} not present (set S2_REALDATA)"
+)
 
 
 @pytest.fixture(autouse=True)

@@ -18,7 +18,7 @@ from pipeline.errors import SourceError, StoreError
 from pipeline.sources import digest
 from pipeline.sources.hdf5 import demo_order, import_hdf5, write_sample_hdf5
 from pipeline.store import Store
-from tests.conftest import REALDATA, random_demo, write_robomimic
+from tests.conftest import REALDATA, needs_realdata, random_demo, write_robomimic
 
 
 def test_demo_order_is_numeric() -> None:
@@ -217,6 +217,7 @@ def test_bad_inputs(tmp_path: Path) -> None:
     )
 
 
+@needs_realdata
 @pytest.mark.parametrize(
     "name",
     [
@@ -276,6 +277,7 @@ def test_cli_import_inspect_and_errors(sample_h5: Path, tmp_path: Path, run_cli)
     assert rc == 2 and "not a zarr store" in err
 
 
+@needs_realdata
 def test_cli_exit_status_without_traceback(tmp_path: Path) -> None:
     src = REALDATA / "hdf5" / "robosuite_v1.4_Lift_demo.hdf5"
 

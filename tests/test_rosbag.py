@@ -34,9 +34,8 @@ from pipeline.sources.resample import Aligner
 from pipeline.sources.rosbag import bag_info, decode_image, import_bags
 from pipeline.sources.scene import scoop_episode
 from pipeline.store import Store
+from tests.conftest import REALDATA, needs_realdata
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "realdata"
-needs_real = pytest.mark.skipif(not REAL.is_dir(), reason="../shared/realdata not present")
 NS = 1_000_000_000
 T0 = 1_600_000_000 * NS
 JOINTS = [f"j{i}" for i in range(7)]
@@ -838,10 +837,10 @@ def test_params_section_builds_the_config():
 
 
 def _real(*parts: str) -> Path:
-    return REAL.joinpath(*parts)
+    return REALDATA.joinpath(*parts)
 
 
-@needs_real
+@needs_realdata
 def test_real_rerun_mcap_rgb8_and_jpeg(tmp_path):
     bag = _real("ros2_mcap", "rerun_rosbag2_2025_09_10-13_03_56_0.mcap")
     topics = ("/image", "/compressed_image", "/joint_state")
@@ -869,7 +868,7 @@ def test_real_rerun_mcap_rgb8_and_jpeg(tmp_path):
     np.testing.assert_array_equal(action[0], msgs["/joint_state"].position.astype(np.float32))
 
 
-@needs_real
+@needs_realdata
 @pytest.mark.parametrize(
     ("name", "topic", "shape"),
     [
@@ -899,7 +898,7 @@ def test_real_fiducials_jpg(tmp_path, name, topic, shape):
     assert img.std() > 10  # a real picture, not a blank
 
 
-@needs_real
+@needs_realdata
 def test_real_ros_numpy_rgb8_and_png(tmp_path):
     bag = _real("ros1", "ros_numpy_test.bag")
     with AnyReader([bag]) as r:
@@ -924,7 +923,7 @@ def test_real_ros_numpy_rgb8_and_png(tmp_path):
         import_bags([bag], tmp_path / "c.zarr", replace(c, on_bad_stamp="fail"))
 
 
-@needs_real
+@needs_realdata
 def test_real_kuka_joint_states_and_compressed_chunks(tmp_path):
     kuka = bag_info([_real("ros1", "kuka_lwr_joint_states.bag")])[0]
     js = kuka["topics"][0]
@@ -952,7 +951,7 @@ def test_real_kuka_joint_states_and_compressed_chunks(tmp_path):
     assert infos[2]["topics"][0]["rate_hz"] == pytest.approx(1.0, abs=1e-6)
 
 
-@needs_real
+@needs_realdata
 def test_real_custom_types_talker_bare_db3_and_idl(tmp_path):
     for storage in ("ros2_sqlite3", "ros2_mcap"):
         path = _real(storage, "rosbag2_cdr_test")
@@ -1026,7 +1025,7 @@ def test_real_custom_types_talker_bare_db3_and_idl(tmp_path):
     _fails([ros1_custom], tmp_path / "e.zarr", c, "no topic '/x'")
 
 
-@needs_real
+@needs_realdata
 def test_real_ros2bag_tools_invalid_nanosec(tmp_path):
     bag = _real("ros2_sqlite3", "ros2bag_tools_images.bag")  # a ROS 2 folder named *.bag
     info = bag_info([bag])[0]["topics"][0]
