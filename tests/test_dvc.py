@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import yaml
 
+from pipeline.sources.bag_sample import write_sample_bags
 from pipeline.sources.hdf5 import import_hdf5, write_sample_hdf5
 from pipeline.store import Store
 from tests.conftest import REPO
@@ -35,11 +36,12 @@ def dvc_repo(tmp_path_factory: pytest.TempPathFactory) -> Path:
     for name in ("stages", "pipeline"):
         shutil.copytree(REPO / name, repo / name, ignore=shutil.ignore_patterns("__pycache__"))
     params = yaml.safe_load((repo / "params.yaml").read_text())
-    params["sources"] = {k: v for k, v in params["sources"].items() if v["kind"] == "hdf5"}
-    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     for name, src in params["sources"].items():
         instance = "cereal" if "cereal" in name else "rice"
-        write_sample_hdf5(repo / src["path"], instance=instance, demos=3, seed=1, frames=10)
+        if src["kind"] == "hdf5":
+            write_sample_hdf5(repo / src["path"], instance=instance, demos=3, seed=1, frames=10)
+        else:
+            write_sample_bags(repo / src["path"], instance=instance, episodes=2, seed=1)
     _run(repo, "git", "init", "-q")
     _run(repo, sys.executable, "-m", "dvc", "init", "-q")
     _run(repo, sys.executable, "-m", "dvc", "config", "core.analytics", "false")
@@ -50,6 +52,11 @@ def test_repro_imports_then_does_nothing(dvc_repo: Path, tmp_path: Path) -> None
     res = _run(dvc_repo, sys.executable, "-m", "dvc", "repro")
     assert "Running stage 'import@scoop_rice'" in res.stdout
     assert "Running stage 'import@scoop_cereal'" in res.stdout
+    assert "Running stage 'import@scoop_bags'" in res.stdout
+    bags = Store(dvc_repo / "data/imported/scoop_bags.zarr", kind="imported")
+    assert bags.n_episodes == 2 and bags.episode_names == ["episode_0", "episode_1"]
+    assert bags.array("robot0_eye_in_hand_image").shape[1:] == (128, 128, 3)
+    assert bags.array("action").shape == (bags.n_frames, 6)
     store = Store(dvc_repo / "data/imported/scoop_rice.zarr", kind="imported")
     assert store.n_episodes == 3 and store.n_frames == 30
     # The stage's store equals a direct import of the same file with the same selection.
@@ -80,6 +87,7 @@ def test_param_change_reruns_only_its_stage(dvc_repo: Path) -> None:
     res = _run(dvc_repo, sys.executable, "-m", "dvc", "repro")
     assert "Running stage 'import@scoop_cereal'" in res.stdout
     assert "Running stage 'import@scoop_rice'" not in res.stdout
+    assert "Running stage 'import@scoop_bags'" not in res.stdout
     assert Store(dvc_repo / "data/imported/scoop_cereal.zarr").episode_names == ["demo_3"]
 
 
