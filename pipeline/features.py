@@ -111,6 +111,9 @@ def normalize_depth(
         groups = [slice(i, i + 1) for i in range(len(x))]
     elif mode == "episode":
         ends = [len(x)] if episode_ends is None else [int(e) for e in episode_ends]
+        steps = np.diff([0, *ends])
+        if episode_ends is not None and (not ends or ends[-1] != len(x) or (steps <= 0).any()):
+            raise ValueError(f"episode_ends {ends} must increase and end at {len(x)} frames")
         groups = [slice(a, b) for a, b in zip([0, *ends[:-1]], ends, strict=True)]
     else:
         raise ValueError(f"unknown depth normalisation {mode!r}")

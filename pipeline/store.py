@@ -227,7 +227,7 @@ class StoreWriter:
         if len(set(counts.values())) > 1:
             raise StoreError(f"{self.path}: arrays differ in length at episode end: {counts}")
         total = next(iter(counts.values()), 0)
-        if self.episode_ends and total == self.episode_ends[-1]:
+        if total == (self.episode_ends[-1] if self.episode_ends else 0):
             raise StoreError(f"{self.path}: episode {len(self.episode_ends)} has no frames")
         self.episode_ends.append(total)
 

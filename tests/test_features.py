@@ -132,6 +132,9 @@ def test_normalize_depth_per_episode() -> None:
     np.testing.assert_allclose(two[2], ramp[0] / 2, atol=1e-6)
     with pytest.raises(ValueError, match="low < high"):
         normalize_depth(d, "frame", 0.5, 0.5)
+    for bad in ([2], [2, 2, 4], [2, 5]):  # short, empty episode, past the end
+        with pytest.raises(ValueError, match="must increase and end at 4 frames"):
+            normalize_depth(d, "episode", 0.0, 1.0, episode_ends=bad)
 
 
 def test_encoder_depth_uses_configured_mode(tiny: Path, frames: np.ndarray) -> None:

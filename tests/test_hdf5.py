@@ -143,6 +143,29 @@ def test_camera_and_lowdim_selection(tmp_path: Path) -> None:
     assert not (tmp_path / "d.zarr").exists()
 
 
+def test_key_as_camera_and_lowdim_refused_or_not_duplicated(tmp_path: Path) -> None:
+    rng = np.random.default_rng(7)
+    demos = {"demo_1": random_demo(rng, 4)}
+    demos["demo_1"]["obs"]["wrist_rgb"] = rng.integers(0, 256, (4, 8, 8, 3), dtype=np.uint8)
+    src = write_robomimic(tmp_path / "k.hdf5", demos)
+    # A camera named with --camera leaves the default low-dim keys.
+    import_hdf5(src, tmp_path / "a.zarr", cameras=["wrist_rgb"])
+    store = Store(tmp_path / "a.zarr")
+    assert store.data_keys() == ["action", "object", "robot0_eef_pos", "wrist_rgb"]
+    assert store.array("wrist_rgb").dtype == np.uint8
+    with pytest.raises(SourceError, match="'agentview_image' is given both as a camera and"):
+        import_hdf5(src, tmp_path / "b.zarr", lowdim=["agentview_image"])
+    assert not (tmp_path / "b.zarr").exists()
+
+
+def test_camera_dtype_checked_in_every_demo(tmp_path: Path) -> None:
+    rng = np.random.default_rng(8)
+    other = random_demo(rng, 3)
+    other["obs"]["agentview_image"] = other["obs"]["agentview_image"].astype(np.float32) / 255
+    src = write_robomimic(tmp_path / "f.hdf5", {"demo_1": random_demo(rng, 3), "demo_2": other})
+    _expect(src, tmp_path, "demo_2: camera agentview_image is float32; expected uint8")
+
+
 def test_gzip_obs_and_many_shards(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(schema, "SHARD_BYTES", 8 * 8 * 3 * 5)  # 5 frames a shard
     rng = np.random.default_rng(3)

@@ -65,6 +65,14 @@ def test_missing_model_dir_names_model_and_command(tmp_path: Path) -> None:
         resolve(ModelsConfig(depth=ModelRef(str(tmp_path / "empty"))), "depth")
 
 
+def test_missing_relative_models_dir_is_a_directory_error(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)  # `--models-dir nope` / `models: {dir: nope}`, relative
+    with pytest.raises(ModelError, match=r"detector model directory nope/detector does not exist"):
+        resolve(ModelsConfig(dir="nope"), "detector")
+
+
 def test_model_not_in_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path))
     refs = ModelsConfig(segmenter=ModelRef("nobody/no-such-model", "v1"))

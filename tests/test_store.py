@@ -90,6 +90,13 @@ def test_unequal_arrays_and_empty_episode_refused(tmp_path: Path) -> None:
             w.end_episode()
 
 
+def test_empty_first_episode_refused(tmp_path: Path) -> None:
+    with StoreWriter(tmp_path / "z.zarr", "imported") as w:
+        w.add_array("action", (2,), np.float32)
+        with pytest.raises(StoreError, match="episode 0 has no frames"):
+            w.end_episode()
+
+
 def _patch_attr(path: Path, key: str, value: object) -> None:
     meta = json.loads((path / "zarr.json").read_text())
     meta["attributes"][key] = value

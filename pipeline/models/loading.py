@@ -60,7 +60,7 @@ def model_ref(models: ModelsConfig, role: Role) -> ModelRef:
 def resolve(models: ModelsConfig, role: Role) -> ResolvedModel:
     """Locate `role`'s files without the network; ModelError naming it and the fix otherwise."""
     ref = model_ref(models, role)
-    if _looks_like_dir(ref.id):
+    if models.dir is not None or _looks_like_dir(ref.id):
         path = Path(ref.id).expanduser()
         if not path.is_dir():
             raise ModelError(f"{role} model directory {path} does not exist; {FETCH_HINT}")

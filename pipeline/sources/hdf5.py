@@ -152,7 +152,11 @@ def _plan(
     obs_keys = sorted(first["obs"].keys())
     image_keys = [k for k in obs_keys if k.endswith("_image")]
     cams = _select(src, "camera", cameras, image_keys, obs_keys)
-    low = _select(src, "low-dim", lowdim, [k for k in obs_keys if k not in image_keys], obs_keys)
+    low = _select(
+        src, "low-dim", lowdim, [k for k in obs_keys if k not in image_keys + cams], obs_keys
+    )
+    if both := [k for k in low if k in cams]:
+        raise SourceError(f"{src}: obs key {both[0]!r} is given both as a camera and as low-dim")
     if "action" in cams + low:
         raise SourceError(
             f"{src}: obs/action would clash with the actions in data/action; "
@@ -199,6 +203,8 @@ def _plan(
                 raise SourceError(
                     f"{where}: obs/{key} rows are {ds.shape[1:]}, in {demos[0]} {shapes[key][0]}"
                 )
+            if key in cams and ds.dtype != np.uint8:
+                raise SourceError(f"{where}: camera {key} is {ds.dtype}; expected uint8")
         values = np.asarray(actions[()], dtype=np.float64)
         bad = ~np.isfinite(values)
         if bad.any():
