@@ -215,6 +215,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             traceback.print_exc()
         print(f"s2: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # e.g. an output folder without write permission
+        if args.debug:
+            traceback.print_exc()
+        print(f"s2: error: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("s2: interrupted", file=sys.stderr)
         return 130

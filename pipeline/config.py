@@ -75,7 +75,9 @@ class BagSourceConfig:
 
     kind: Literal["bags"]
     path: str
-    fps: float  # output rate: frames are taken on a fixed grid at this rate
+    fps: float = field(
+        metadata={"range": (1e-3, 1e4)}
+    )  # output rate: frames are taken on a fixed grid at this rate
     image_topic: str  # sensor_msgs Image or CompressedImage -> data/<image_key>
     state_topic: str | None = None  # -> data/state; None: no state array
     action_topic: str | None = None  # -> data/action; required to import (schema v1 needs it)
@@ -88,7 +90,9 @@ class BagSourceConfig:
     joint_names: list[str] | None = None  # JointState order; None: as in the first message
     size: str | None = None  # output image size "HxW"; None: as recorded
     clock: Literal["header", "log"] = "header"  # align on header stamps or on log time
-    tolerance: float = 0.5  # seconds a stream may be stale at a grid time
+    tolerance: float = field(
+        default=0.5, metadata={"range": (0.0, None)}
+    )  # seconds a stream may be stale at a grid time
     on_gap: Literal["drop", "fail"] = "drop"
     on_bad_stamp: Literal["log", "fail"] = "log"  # invalid header stamps: use log time, or fail
 
@@ -105,9 +109,9 @@ class DepthConfig:
     """
 
     normalize: Literal["frame", "episode"] = "frame"
-    low: float = 0.02
-    high: float = 0.98
-    batch_size: int = 8
+    low: float = field(default=0.02, metadata={"range": (0.0, 1.0)})
+    high: float = field(default=0.98, metadata={"range": (0.0, 1.0)})
+    batch_size: int = field(default=8, metadata={"range": (1, None)})
     device: str = "auto"  # auto: CUDA when present, else CPU; or cpu, cuda, cuda:1, ...
 
 
@@ -121,14 +125,14 @@ class SegmentConfig:
     `detector_size` is Grounding DINO's shortest image edge (None: the processor's, 800).
     """
 
-    box_threshold: float = 0.35
-    text_threshold: float = 0.25
+    box_threshold: float = field(default=0.35, metadata={"range": (0.0, 1.0)})
+    text_threshold: float = field(default=0.25, metadata={"range": (0.0, 1.0)})
     fuse: Literal["max"] = "max"
     fuse_mode: Literal["binary", "prob"] = "binary"
     per_class: bool = False
-    max_detections: int = 16
-    detector_size: int | None = None
-    batch_size: int = 8
+    max_detections: int = field(default=16, metadata={"range": (1, None)})
+    detector_size: int | None = field(default=None, metadata={"range": (32, None)})
+    batch_size: int = field(default=8, metadata={"range": (1, None)})
     device: str = "auto"  # auto: CUDA when present, else CPU; or cpu, cuda, cuda:1, ...
 
 
@@ -143,8 +147,8 @@ class VariantConfig:
 @dataclass(frozen=True)
 class RayConfig:
     address: str | None = None
-    num_gpus_per_actor: float = 0
-    actors: int = 1
+    num_gpus_per_actor: float = field(default=0, metadata={"range": (0.0, None)})
+    actors: int = field(default=1, metadata={"range": (1, None)})
 
 
 @dataclass(frozen=True)
@@ -238,7 +242,7 @@ def _build(cls: Any, value: Any, where: str) -> Any:
         raise ConfigError(f"{where} must be a mapping, got {value!r}")
     hints = _hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(value) - set(fields))
+    unknown = sorted(str(k) for k in set(value) - set(fields))
     if unknown:
         known = ", ".join(fields)
         raise ConfigError(
@@ -249,9 +253,20 @@ def _build(cls: Any, value: Any, where: str) -> Any:
         path = f"{where}.{name}" if where else name
         if name in value:
             kwargs[name] = _convert(hints[name], value[name], path)
+            _check_range(f, kwargs[name], path)
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise ConfigError(f"missing required key {path}")
     return cls(**kwargs)
+
+
+def _check_range(f: dataclasses.Field[Any], value: Any, path: str) -> None:
+    """Bounds declared as field metadata `range: (low, high)`, either end None for open."""
+    low, high = f.metadata.get("range", (None, None))
+    if value is None:
+        return
+    if (low is not None and value < low) or (high is not None and value > high):
+        span = f"at least {low}" if high is None else f"between {low} and {high}"
+        raise ConfigError(f"{path} is {value!r}; it must be {span}")
 
 
 def parse_params(data: Any, origin: str = "params.yaml") -> Params:
@@ -260,6 +275,11 @@ def parse_params(data: Any, origin: str = "params.yaml") -> Params:
         params: Params = _build(Params, data, "")
     except ConfigError as exc:
         raise ConfigError(f"{origin}: {exc}") from None
+    if params.depth.low >= params.depth.high:
+        raise ConfigError(
+            f"{origin}: depth.low ({params.depth.low}) must be below "
+            f"depth.high ({params.depth.high})"
+        )
     for name, variant in params.variants.items():
         if variant.source not in params.sources:
             raise ConfigError(
@@ -282,6 +302,8 @@ def load_params(path: str | Path = "params.yaml") -> Params:
         text = path.read_text()
     except FileNotFoundError:
         raise ConfigError(f"{path}: not found; run from the repository root") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot be read ({exc.strerror or exc})") from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:

@@ -169,8 +169,9 @@ class StoreWriter:
             raise StoreError(f"{self.path}: already exists; pass --force to replace it")
         if not self.path.parent.is_dir():
             raise StoreError(f"{self.path.parent}: output folder does not exist")
-        for stale in self.path.parent.glob(f".{self.path.name}.partial-*"):
-            shutil.rmtree(stale, ignore_errors=True)  # left by a killed run
+        for pattern in (".partial-*", ".old-*"):  # left by a killed run
+            for stale in self.path.parent.glob(f".{self.path.name}{pattern}"):
+                shutil.rmtree(stale, ignore_errors=True)
         self.tmp = self.path.parent / f".{self.path.name}.partial-{uuid.uuid4().hex[:8]}"
         self.group = zarr.open_group(self.tmp, mode="w-", zarr_format=3)
         self.arrays: dict[str, _ArrayWriter] = {}
@@ -237,6 +238,10 @@ class StoreWriter:
 
     def commit(self, attrs: dict[str, Any]) -> Path:
         """Flush every shard, write meta and attributes, and rename the store into place."""
+        closed = self.episode_ends[-1] if self.episode_ends else 0
+        open_rows = {k: a.rows for k, a in self.arrays.items() if a.rows != closed}
+        if open_rows:
+            raise StoreError(f"{self.path}: rows after the last end_episode(): {open_rows}")
         for a in self.arrays.values():
             a.finish()
         self._stop_writers()

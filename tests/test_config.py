@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -71,10 +72,19 @@ def test_kinds_select_their_section() -> None:
             "experiments.e.eval_on names 'w'",
         ),
         ([1, 2], "must be a mapping"),
+        ({"depth": {"batch_size": 0}}, "depth.batch_size is 0; it must be at least 1"),
+        ({"segment": {"box_threshold": 1.5}}, "segment.box_threshold is 1.5; it must be between"),
+        ({"depth": {"low": 0.9, "high": 0.1}}, "depth.low (0.9) must be below depth.high (0.1)"),
+        ({"ray": {"actors": 0}}, "ray.actors is 0; it must be at least 1"),
+        (
+            {"sources": {"b": {"kind": "bags", "path": "x", "fps": 0, "image_topic": "/c"}}},
+            "sources.b.fps is 0.0; it must be between",
+        ),
+        ({"sources": {"a": {"kind": "hdf5", "path": "x", 1: 2, "camras": 3}}}, "unknown key"),
     ],
 )
 def test_mistakes_name_the_key(data: object, message: str) -> None:
-    with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(".", r"\.")):
+    with pytest.raises(ConfigError, match=re.escape(message)):
         parse_params(data)
 
 
@@ -82,6 +92,9 @@ def test_file_errors(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="not found"):
         load_params(tmp_path / "params.yaml")
     bad = tmp_path / "params.yaml"
+    (tmp_path / "dir.yaml").mkdir()
+    with pytest.raises(ConfigError, match="cannot be read"):
+        load_params(tmp_path / "dir.yaml")
     bad.write_text("sources: [unclosed\n")
     with pytest.raises(ConfigError, match="not valid YAML"):
         load_params(bad)

@@ -125,3 +125,19 @@ def test_layout_rules() -> None:
     assert vec.chunk_rows == schema.VECTOR_CHUNK_ROWS and vec.shard_rows % vec.chunk_rows == 0
     huge = schema.layout_for((4000, 4000, 3), np.dtype(np.uint8))
     assert huge.shard_rows == 1
+
+
+def test_rows_outside_an_episode_and_stale_leftovers(tmp_path: Path) -> None:
+    out = tmp_path / "z.zarr"
+    (tmp_path / ".z.zarr.old-dead").mkdir()  # a kill between commit's two renames
+    (tmp_path / ".z.zarr.partial-dead").mkdir()  # a killed writer
+    with (
+        pytest.raises(StoreError, match="rows after the last end_episode"),
+        StoreWriter(out, "imported") as w,
+    ):
+        w.add_array("action", (2,), np.float32)
+        w.append("action", np.zeros((3, 2), np.float32))
+        w.end_episode()
+        w.append("action", np.zeros((1, 2), np.float32))
+        w.commit({})
+    assert list(tmp_path.iterdir()) == []
