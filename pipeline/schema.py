@@ -15,20 +15,20 @@ import numpy as np
 SCHEMA_VERSION = 1
 KINDS = ("imported", "depth", "mask", "dataset")
 
-# Arrays every store of a kind must have, beside meta/episode_ends.
-REQUIRED_ARRAYS: dict[str, tuple[str, ...]] = {
-    "imported": ("data/action",),
-    "depth": ("data/depth",),
-    "mask": ("data/mask",),
-    "dataset": ("data/action",),
-}
-
 DATA = "data"
 ACTION = "data/action"
 EPISODE_ENDS = "meta/episode_ends"  # int64, cumulative, exclusive
 EPISODE_NAME = "meta/episode_name"  # str: source demo or bag name
 EPISODE_INSTRUCTION = "meta/episode_instruction"  # str: language instruction, "" where none
 FILTER_PREFIX = "meta/filter/"  # meta/filter/<key>: int64 episode indices of a subset
+
+# Arrays every store of a kind must have, beside meta/episode_ends.
+REQUIRED_ARRAYS: dict[str, tuple[str, ...]] = {
+    "imported": (ACTION,),
+    "depth": ("data/depth",),
+    "mask": ("data/mask",),
+    "dataset": (ACTION,),
+}
 
 # Root attribute names.
 ATTR_SCHEMA = "schema"
