@@ -32,8 +32,8 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from pipeline.config import BagSourceConfig
+from pipeline.samples.scene import scoop_episode
 from pipeline.sources.rosbag import import_bags
-from pipeline.sources.scene import scoop_episode
 from pipeline.store import StoreWriter
 
 NS = 1_000_000_000

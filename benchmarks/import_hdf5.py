@@ -24,7 +24,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from pipeline.sources.hdf5 import demo_order, import_hdf5, write_sample_hdf5
+from pipeline.samples.hdf5 import write_sample_hdf5
+from pipeline.sources.hdf5 import demo_order, import_hdf5
 
 
 def repeat_file(src: Path, dst: Path, times: int) -> None:

@@ -97,7 +97,7 @@ def _cmd_import_hdf5(args: argparse.Namespace) -> int:
 
 
 def _cmd_sample_hdf5(args: argparse.Namespace) -> int:
-    from pipeline.sources.hdf5 import write_sample_hdf5
+    from pipeline.samples.hdf5 import write_sample_hdf5
 
     write_sample_hdf5(
         args.out,

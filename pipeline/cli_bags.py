@@ -217,7 +217,7 @@ def _print_info(info: dict[str, Any]) -> None:
 
 
 def _cmd_sample(args: argparse.Namespace) -> int:
-    from pipeline.sources.bag_sample import write_sample_bags
+    from pipeline.samples.bags import write_sample_bags
 
     paths = write_sample_bags(
         args.out, instance=args.instance, episodes=args.episodes, seed=args.seed, force=args.force

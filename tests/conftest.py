@@ -15,7 +15,7 @@ import pytest
 
 from pipeline.cli import main
 from pipeline.models.tiny import write_tiny_models
-from pipeline.sources.hdf5 import write_sample_hdf5
+from pipeline.samples.hdf5 import write_sample_hdf5
 
 REPO = Path(__file__).resolve().parents[1]
 # Real third-party files (see PROVENANCE.md there); CI lays shared/ beside the checkout.

@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline.sources.bag_sample import write_sample_bags
-from pipeline.sources.hdf5 import import_hdf5, write_sample_hdf5
+from pipeline.samples.bags import write_sample_bags
+from pipeline.samples.hdf5 import write_sample_hdf5
+from pipeline.sources.hdf5 import import_hdf5
 from pipeline.store import Store
 from tests.conftest import REPO
 

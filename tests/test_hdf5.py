@@ -15,8 +15,9 @@ import pytest
 
 from pipeline import schema
 from pipeline.errors import SourceError, StoreError
+from pipeline.samples.hdf5 import write_sample_hdf5
 from pipeline.sources import digest
-from pipeline.sources.hdf5 import demo_order, import_hdf5, write_sample_hdf5
+from pipeline.sources.hdf5 import demo_order, import_hdf5
 from pipeline.store import Store
 from tests.conftest import REALDATA, needs_realdata, random_demo, write_robomimic
 

@@ -28,11 +28,12 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from pipeline import cli
 from pipeline.config import BagSourceConfig, parse_params
 from pipeline.errors import ConfigError, SourceError, StoreError
-from pipeline.sources import bag_sample, digest, rosbag
+from pipeline.samples import bags as bag_sample
+from pipeline.samples.scene import scoop_episode
+from pipeline.sources import digest, rosbag
 from pipeline.sources.bag_files import find_bags
 from pipeline.sources.resample import Aligner
 from pipeline.sources.rosbag import bag_info, decode_image, import_bags
-from pipeline.sources.scene import scoop_episode
 from pipeline.store import Store
 from tests.conftest import REALDATA, needs_realdata
 

@@ -1,4 +1,4 @@
-"""ROS1 / ROS2 bags in, an imported store out; with bag_sample, the only importer of rosbags.
+"""ROS1 / ROS2 bags in, an imported store out; with samples/bags.py, the only rosbags importer.
 
 One bag is one episode: a ROS1 `.bag` file, a ROS2 bag folder (sqlite3 or mcap storage, zstd
 file or message compression) or a bare `.db3` / `.mcap` file. An image topic, an action topic and

@@ -4,7 +4,7 @@ Each episode is one bag with a wrist camera at 10 Hz, 7-joint states at 100 Hz a
 velocity commands at 50 Hz, header stamps a few milliseconds behind log time and a little jitter,
 like a real recorder. Formats rotate over ROS1 `.bag`, ROS2 sqlite3 and ROS2 mcap folders, and
 images alternate between raw rgb8 and JPEG on the same topic, so one source exercises every path
-of the importer. The scene runs at its own 20 Hz (pipeline.sources.scene): the camera shows every
+of the importer. The scene runs at its own 20 Hz (pipeline.samples.scene): the camera shows every
 other step and a command holds until the next step, as a teleoperation loop does.
 """
 
@@ -24,8 +24,8 @@ from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
 from pipeline.errors import StoreError
+from pipeline.samples.scene import FPS, scoop_episode
 from pipeline.sources.bag_files import find_bags
-from pipeline.sources.scene import FPS, scoop_episode
 
 IMAGE_TOPIC = "/camera/color/image_raw"
 STATE_TOPIC = "/franka/joint_states"
