@@ -2,7 +2,9 @@
 # unknown key is an error. Names under sources / variants / experiments become paths:
 # lower-case letters, digits, '_' and '-'.
 
-models:                 # Hugging Face ids + revisions, or local directories
+models:                 # the three feature models; the stages load them from `dir`
+  dir: weights          # weights/detector, weights/segmenter, weights/depth (dvc.yaml tracks them)
+  # What `s2 models download --dir weights` fetches (`s2 models tiny weights`: smoke models).
   detector: {id: IDEA-Research/grounding-dino-tiny, revision: main}
   segmenter: {id: facebook/sam2.1-hiera-tiny, revision: main}
   depth: {id: depth-anything/Depth-Anything-V2-Small-hf, revision: main}
@@ -25,14 +27,14 @@ sources:                # one import@<name> stage each -> data/imported/<name>.z
     state_topic: /franka/joint_states
     action_topic: /servo/ee_velocity_cmd
 
-depth: {normalize: frame, batch_size: 8}
+depth: {normalize: frame, batch_size: 8}          # depth@<source>: per frame, as deployed
 segment: {box_threshold: 0.35, text_threshold: 0.25, fuse: max, batch_size: 8}
 
 variants:               # a variant = a source seen through a prompt
   rice: {source: scoop_rice, prompt: "rice. bowl."}
   cereal: {source: scoop_cereal, prompt: "cereal. bowl."}
 
-ray: {address: null, num_gpus_per_actor: 0, actors: 1}
+ray: {address: null, num_gpus_per_actor: 0, actors: 1}   # null: local, or RAY_ADDRESS
 
 experiments:
   s2_rice: {variant: rice, obs: [mask, depth], eval_on: [cereal]}

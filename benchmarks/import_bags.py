@@ -31,6 +31,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
+from pipeline import schema
 from pipeline.config import BagSourceConfig
 from pipeline.samples.scene import scoop_episode
 from pipeline.sources.rosbag import import_bags
@@ -130,7 +131,7 @@ def store_alone(out: Path, n: int) -> None:
             w.append("image", frames[i % 8][None])
             w.append("action", np.zeros((1, 6), np.float32))
         w.end_episode()
-        w.commit({})
+        w.commit(schema.provenance(params={}, source={}))
 
 
 def config(fps: float) -> BagSourceConfig:

@@ -14,12 +14,13 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Union
+from typing import Any, Literal, TypeVar, Union
 
 import yaml
 
 from pipeline.errors import ConfigError
 
+T = TypeVar("T")
 NAME_RE = re.compile(r"[a-z0-9][a-z0-9_-]*")
 
 
@@ -31,6 +32,13 @@ def check_name(name: str, what: str) -> str:
             "starting with a letter or digit"
         )
     return name
+
+
+def check_prompt(prompt: Any, where: str) -> str:
+    """A prompt names classes separated by '.': `"rice. bowl."`; at least one class."""
+    if not isinstance(prompt, str) or not [p for p in prompt.split(".") if p.strip()]:
+        raise ConfigError(f"{where} is {prompt!r}; it must name a class, e.g. 'rice. bowl.'")
+    return prompt
 
 
 @dataclass(frozen=True)
@@ -138,17 +146,30 @@ class SegmentConfig:
 
 @dataclass(frozen=True)
 class VariantConfig:
-    """A source seen through a prompt."""
+    """A source seen through a prompt: segment@ and assemble@ run once per variant."""
 
     source: str
-    prompt: str
+    prompt: str  # Grounding DINO classes, e.g. "rice. bowl."; must name at least one class
+    cameras: list[str] | None = None  # cameras to segment and assemble; None: every camera
 
 
 @dataclass(frozen=True)
 class RayConfig:
+    """Where and how the models run (not what they compute, so no stage lists these keys).
+
+    `address` null: a local Ray instance, unless RAY_ADDRESS names a running cluster. Each of
+    `actors` actors holds one copy of the model and reserves `cpus_per_actor` CPUs and
+    `num_gpus_per_actor` GPUs; Ray would then run torch on `cpus_per_actor` threads, so the
+    thread count is set explicitly: `threads_per_actor` (null: the node's cores / actors).
+    Episodes are cut into tasks of at most `frames_per_task` frames, which bounds memory.
+    """
+
     address: str | None = None
     num_gpus_per_actor: float = field(default=0, metadata={"range": (0.0, None)})
-    actors: int = field(default=1, metadata={"range": (1, None)})
+    actors: int = field(default=1, metadata={"range": (1, 1024)})
+    cpus_per_actor: float = field(default=1.0, metadata={"range": (0.0, 1024.0)})
+    threads_per_actor: int | None = field(default=None, metadata={"range": (1, 1024)})
+    frames_per_task: int = field(default=64, metadata={"range": (1, 100000)})
 
 
 @dataclass(frozen=True)
@@ -167,6 +188,67 @@ class Params:
     variants: dict[str, VariantConfig] = field(default_factory=dict)
     ray: RayConfig = RayConfig()
     experiments: dict[str, ExperimentConfig] = field(default_factory=dict)
+
+
+# -- what each stage reads: its section, built from Params, handed to its library function ---
+
+
+@dataclass(frozen=True)
+class DepthStage:
+    """depth@<source>: `depth.*` and the depth model (dvc.yaml lists exactly those keys)."""
+
+    depth: DepthConfig
+    models: ModelsConfig
+    ray: RayConfig
+
+
+@dataclass(frozen=True)
+class SegmentStage:
+    """segment@<variant>: the variant's prompt and cameras, `segment.*`, detector, segmenter."""
+
+    variant: str
+    prompt: str
+    cameras: list[str] | None
+    segment: SegmentConfig
+    models: ModelsConfig
+    ray: RayConfig
+
+
+@dataclass(frozen=True)
+class AssembleStage:
+    """assemble@<variant>: the variant (its name, prompt and cameras, for the record)."""
+
+    variant: str
+    prompt: str
+    cameras: list[str] | None
+
+
+def _variant(params: Params, name: str, origin: str) -> VariantConfig:
+    if name not in params.variants:
+        known = ", ".join(params.variants) or "none defined"
+        raise ConfigError(f"{origin}: no variant {name!r} under variants (known: {known})")
+    return params.variants[name]
+
+
+def depth_stage(params: Params) -> DepthStage:
+    return DepthStage(params.depth, params.models, params.ray)
+
+
+def segment_stage(params: Params, variant: str, origin: str = "params.yaml") -> SegmentStage:
+    v = _variant(params, variant, origin)
+    return SegmentStage(variant, v.prompt, v.cameras, params.segment, params.models, params.ray)
+
+
+def assemble_stage(params: Params, variant: str, origin: str = "params.yaml") -> AssembleStage:
+    v = _variant(params, variant, origin)
+    return AssembleStage(variant, v.prompt, v.cameras)
+
+
+def source_stage(params: Params, source: str, origin: str = "params.yaml") -> SourceConfig:
+    if source not in params.sources:
+        known = ", ".join(params.sources) or "none defined"
+        raise ConfigError(f"{origin}: no source {source!r} under sources (known: {known})")
+    return params.sources[source]
 
 
 def _type_name(tp: Any) -> str:
@@ -269,6 +351,16 @@ def _check_range(f: dataclasses.Field[Any], value: Any, path: str) -> None:
         raise ConfigError(f"{path} is {value!r}; it must be {span}")
 
 
+def parse_section(cls: type[T], data: Any, origin: str) -> T:
+    """Validate one section (a source, `segment`, ...) given as a mapping, e.g. built from
+    command-line options, with the same checks, ranges and defaults as params.yaml's."""
+    try:
+        section: T = _build(cls, data, "")
+    except ConfigError as exc:
+        raise ConfigError(f"{origin}: {exc}") from None
+    return section
+
+
 def parse_params(data: Any, origin: str = "params.yaml") -> Params:
     """Validate a parsed params mapping and check the cross-references between sections."""
     try:
@@ -286,6 +378,7 @@ def parse_params(data: Any, origin: str = "params.yaml") -> Params:
                 f"{origin}: variants.{name}.source is {variant.source!r}, which is not in sources "
                 f"({', '.join(params.sources) or 'none defined'})"
             )
+        check_prompt(variant.prompt, f"{origin}: variants.{name}.prompt")
     for name, exp in params.experiments.items():
         for ref, key in [(exp.variant, "variant"), *((v, "eval_on") for v in exp.eval_on)]:
             if ref not in params.variants:

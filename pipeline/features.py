@@ -16,6 +16,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
+from pipeline import schema
 from pipeline.config import DepthConfig, ModelsConfig, Params, SegmentConfig, to_dict
 from pipeline.models.depth import DepthAnything
 from pipeline.models.grounded_sam2 import (
@@ -128,6 +129,26 @@ def normalize_depth(
         else:
             np.clip((part - lo) / span, 0.0, 1.0, out=out[g])
     return out
+
+
+def stored_mask(mask: np.ndarray) -> np.ndarray:
+    """z_f in [0, 1] as mask stores keep it: uint8 0..255 (binary masks: exactly 0 and 255)."""
+    scaled = np.rint(np.clip(mask, 0.0, 1.0) * schema.MASK_SCALE)
+    return scaled.astype(schema.MASK_DTYPE)
+
+
+def stored_depth(depth: np.ndarray) -> np.ndarray:
+    """z_d in [0, 1] as depth stores keep it (float16)."""
+    return np.asarray(depth).astype(schema.DEPTH_DTYPE)
+
+
+def spatial_semantic(mask: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """A dataset's observation from stored channels: uint8 masks (N,H,W) and float16 depth
+    (N,H,W) -> (N, 2, H, W) float16, mask first (`schema.CHANNELS`)."""
+    z = np.empty((len(mask), 2, *mask.shape[1:]), schema.SPATIAL_SEMANTIC_DTYPE)
+    z[:, 0] = mask / np.float32(schema.MASK_SCALE)
+    z[:, 1] = depth
+    return z
 
 
 def _as_frames(frames: np.ndarray) -> np.ndarray:
@@ -271,6 +292,14 @@ class SpatialSemanticEncoder:
         """z = z_f ⊕ z_d: (N, 2, H, W) float32 in [0, 1], mask channel first."""
         frames = _as_frames(frames)
         return np.stack([self.masks(frames, prompt).mask, self.depth(frames)], axis=1)
+
+    def observation(self, frames: np.ndarray, prompt: str | Sequence[str]) -> np.ndarray:
+        """z exactly as an assembled dataset holds it for these frames: (N, 2, H, W) float16,
+        through the stores' quantisation (mask to 0..255, depth to float16). A deployed policy
+        calls this, so it sees bit for bit what it was trained on."""
+        frames = _as_frames(frames)
+        mask = stored_mask(self.masks(frames, prompt).mask)
+        return spatial_semantic(mask, stored_depth(self.depth(frames)))
 
     # -- provenance ---------------------------------------------------------------------------
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -22,20 +23,28 @@ EPISODE_NAME = "meta/episode_name"  # str: source demo or bag name
 EPISODE_INSTRUCTION = "meta/episode_instruction"  # str: language instruction, "" where none
 FILTER_PREFIX = "meta/filter/"  # meta/filter/<key>: int64 episode indices of a subset
 
-# Arrays every store of a kind must have, beside meta/episode_ends.
-REQUIRED_ARRAYS: dict[str, tuple[str, ...]] = {
-    "imported": (ACTION,),
-    "depth": ("data/depth",),
-    "mask": ("data/mask",),
-    "dataset": (ACTION,),
-}
+STATS_PREFIX = "meta/stats/"  # meta/stats/<array>/<stat>: per-episode statistics (dataset)
+STATS = ("count", "sum", "sumsq", "min", "max")  # (E,) count, (E, D) the others; float64
 
 # Root attribute names.
 ATTR_SCHEMA = "schema"
 ATTR_VERSION = "schema_version"
 ATTR_PRODUCER = "producer"  # {"name", "version"}
 ATTR_PARAMS = "params"  # the exact params the producing step used
-ATTR_SOURCE = "source"  # {"path", "sha256", ...}
+ATTR_SOURCE = "source"  # the recording: {"kind", "path", "sha256", ...}, carried into every store
+ATTR_INPUTS = "inputs"  # derived stores: role -> what the input store was (see `input_record`)
+ATTR_MODELS = "models"  # derived stores: role -> {"id", "revision", "weights_sha256", "smoke"}
+ATTR_CAMERAS = "cameras"  # the camera keys (imported) or the cameras a derived store covers
+ATTR_SMOKE = "smoke_models"  # True when any model behind the store was a tiny random one
+
+# Per-camera arrays of derived stores are named after the camera, as robomimic names depth
+# observations (`robot0_eye_in_hand_image` -> `robot0_eye_in_hand_depth`).
+CAMERA_SUFFIXES = ("_image", "_rgb")
+DEPTH_DTYPE = np.dtype(np.float16)  # z_d in [0, 1]: 11 significant bits, half of float32
+MASK_DTYPE = np.dtype(np.uint8)  # z_f in [0, 1], scaled to 0..255
+MASK_SCALE = 255
+SPATIAL_SEMANTIC_DTYPE = np.dtype(np.float16)  # dataset: (T, C, H, W), channels in [0, 1]
+CHANNELS = ("mask", "depth")  # the spatial-semantic channels, in this order
 
 # Shards hold whole chunks and are written whole, once; this bounds a writer's memory and keeps
 # a store to a handful of files (DVC's cost grows with file count).
@@ -63,6 +72,54 @@ def layout_for(row_shape: tuple[int, ...], dtype: np.dtype) -> Layout:
     return Layout(chunk_rows=chunk_rows, shard_rows=shard_rows)
 
 
+def camera_base(camera: str) -> str:
+    """`robot0_eye_in_hand_image` -> `robot0_eye_in_hand` (LIBERO's `eye_in_hand_rgb` too)."""
+    for suffix in CAMERA_SUFFIXES:
+        if camera.endswith(suffix) and len(camera) > len(suffix):
+            return camera[: -len(suffix)]
+    return camera
+
+
+def depth_key(camera: str) -> str:
+    return f"{camera_base(camera)}_depth"
+
+
+def mask_key(camera: str) -> str:
+    return f"{camera_base(camera)}_mask"
+
+
+def detection_keys(camera: str) -> dict[str, str]:
+    """The detections behind a camera's mask: boxes (T,K,4) xyxy frame pixels, scores (T,K),
+    labels (T,K) int16 prompt-class index (-1 none or padding), count (T,) int32."""
+    m = mask_key(camera)
+    return {k: f"{m}_{k}" for k in ("boxes", "scores", "labels", "count")}
+
+
+def per_class_key(camera: str) -> str:
+    """(T, C, H, W) uint8: one mask per prompt class (`segment.per_class`)."""
+    return f"{mask_key(camera)}_per_class"
+
+
+def spatial_semantic_key(camera: str) -> str:
+    return f"{camera_base(camera)}_spatial_semantic"
+
+
+def stats_key(array: str, stat: str) -> str:
+    return f"{STATS_PREFIX}{array}/{stat}"
+
+
+def required_arrays(kind: str, attrs: dict[str, Any]) -> list[str]:
+    """Arrays a store of `kind` must have beside meta/episode_ends; per camera for features."""
+    cameras = attrs.get(ATTR_CAMERAS) or []
+    if not isinstance(cameras, list):
+        cameras = []
+    per_camera = {"depth": depth_key, "mask": mask_key, "dataset": spatial_semantic_key}
+    names = [ACTION] if kind in ("imported", "dataset") else []
+    if kind in per_camera:
+        names += [f"{DATA}/{per_camera[kind](str(c))}" for c in cameras]
+    return names
+
+
 def check_kind(kind: object, version: object) -> str | None:
     """Return why a store of this kind and version cannot be read, or None when it can."""
     if kind not in KINDS:
@@ -70,3 +127,27 @@ def check_kind(kind: object, version: object) -> str | None:
     if version != SCHEMA_VERSION:
         return f"schema_version {version!r} (this s2-pipeline reads version {SCHEMA_VERSION})"
     return None
+
+
+def provenance(
+    *,
+    params: Any,
+    source: dict[str, Any],
+    inputs: dict[str, Any] | None = None,
+    models: dict[str, Any] | None = None,
+    cameras: list[str] | None = None,
+    **extra: Any,
+) -> dict[str, Any]:
+    """The root attributes every stage records, in one shape: the exact params it used, the
+    recording it descends from (`source`, copied unchanged from store to store, so a dataset
+    names the file and sha256 it was built from), the input stores, and the models."""
+    attrs: dict[str, Any] = {ATTR_PARAMS: params, ATTR_SOURCE: source}
+    if inputs is not None:
+        attrs[ATTR_INPUTS] = inputs
+    if models is not None:
+        attrs[ATTR_MODELS] = models
+        attrs[ATTR_SMOKE] = any(bool(m.get("smoke")) for m in models.values())
+    if cameras is not None:
+        attrs[ATTR_CAMERAS] = cameras
+    attrs.update(extra)
+    return attrs

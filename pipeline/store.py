@@ -232,12 +232,39 @@ class StoreWriter:
             raise StoreError(f"{self.path}: episode {len(self.episode_ends)} has no frames")
         self.episode_ends.append(total)
 
+    def write_episode(self, arrays: dict[str, np.ndarray]) -> None:
+        """Append one whole episode: every `data/<name>` array at once, declared on first use
+        with the episode's row shape and dtype."""
+        for name, rows in arrays.items():
+            if f"{schema.DATA}/{name}" not in self.arrays:
+                if self.episode_ends:
+                    raise StoreError(f"{self.path}: array {name} appears after the first episode")
+                self.add_array(name, rows.shape[1:], rows.dtype)
+            self.append(name, rows)
+        self.end_episode()
+
+    def copy_episode_meta(self, store: Store) -> None:
+        """Episode names, instructions and filter keys of `store`, whose episodes these are."""
+        self.set_meta(schema.EPISODE_NAME, np.array(store.episode_names, dtype=str))
+        self.set_meta(
+            schema.EPISODE_INSTRUCTION,
+            np.array(store.meta_strings(schema.EPISODE_INSTRUCTION), dtype=str),
+        )
+        for key, indices in store.filter_keys().items():
+            self.set_meta(f"{schema.FILTER_PREFIX}{key}", np.asarray(indices, dtype=np.int64))
+
     def set_meta(self, name: str, values: np.ndarray) -> None:
         """An episode-level array under meta/ (names, instructions, filter subsets)."""
         self._meta[name] = values
 
     def commit(self, attrs: dict[str, Any]) -> Path:
-        """Flush every shard, write meta and attributes, and rename the store into place."""
+        """Flush every shard, write meta and attributes, and rename the store into place.
+
+        `attrs` is what `schema.provenance` builds: it must name the params and the source.
+        """
+        missing = [k for k in (schema.ATTR_PARAMS, schema.ATTR_SOURCE) if k not in attrs]
+        if missing:
+            raise ValueError(f"store attributes lack {missing}; build them with schema.provenance")
         closed = self.episode_ends[-1] if self.episode_ends else 0
         open_rows = {k: a.rows for k, a in self.arrays.items() if a.rows != closed}
         if open_rows:
@@ -256,7 +283,8 @@ class StoreWriter:
                 if len(values):
                     arr[:] = values
             else:
-                self.group.create_array(name, data=values, chunks=(max(1, len(values)),))
+                chunks = tuple(max(1, n) for n in values.shape) or (1,)
+                self.group.create_array(name, data=values, chunks=chunks)
         full = {
             schema.ATTR_SCHEMA: self.kind,
             schema.ATTR_VERSION: schema.SCHEMA_VERSION,
@@ -312,7 +340,7 @@ class Store:
         self.kind: str = str(found)
         missing = [
             n
-            for n in (schema.EPISODE_ENDS, *schema.REQUIRED_ARRAYS[self.kind])
+            for n in (schema.EPISODE_ENDS, *schema.required_arrays(self.kind, self.attrs))
             if n not in self.group
         ]
         if missing:
@@ -364,6 +392,72 @@ class Store:
     def episode_slice(self, i: int) -> slice:
         start = int(self.episode_ends[i - 1]) if i > 0 else 0
         return slice(start, int(self.episode_ends[i]))
+
+    def cameras(self) -> list[str]:
+        """Camera arrays: uint8 (T, H, W, 3) under data/, in the order the store lists them."""
+        listed = self.attrs.get(schema.ATTR_CAMERAS)
+        keys = self.data_keys()
+        found = [
+            k
+            for k in keys
+            if (a := self.array(k)).ndim == 4 and a.shape[-1] == 3 and a.dtype == np.uint8
+        ]
+        if isinstance(listed, list) and self.kind == "imported":
+            return [c for c in listed if c in found] + [c for c in found if c not in listed]
+        return found
+
+    def episode(self, i: int, keys: Sequence[str]) -> dict[str, np.ndarray]:
+        """Episode `i` of each array in `keys`, one contiguous read per array."""
+        if not 0 <= i < self.n_episodes:
+            raise StoreError(f"{self.path}: no episode {i}; it has {self.n_episodes}")
+        sl = self.episode_slice(i)
+        return {k: np.asarray(self.array(k)[sl]) for k in keys}
+
+    def iter_episodes(
+        self, keys: Sequence[str], episodes: Sequence[int] | None = None
+    ) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
+        """(index, arrays) per episode, in order: memory follows one episode, not the store."""
+        for i in range(self.n_episodes) if episodes is None else episodes:
+            yield i, self.episode(i, keys)
+
+    def frames(self, camera: str, indices: Sequence[int]) -> np.ndarray:
+        """Frames of a camera array by global index, (n, H, W, 3) uint8."""
+        cams = self.cameras()
+        if camera not in cams:
+            raise StoreError(
+                f"{self.path}: no camera array {camera!r}; it has {', '.join(cams) or 'none'}"
+            )
+        arr = self.array(camera)
+        bad = [i for i in indices if not 0 <= i < arr.shape[0]]
+        if bad:
+            raise StoreError(f"{self.path}: frame {bad[0]} is out of range ({arr.shape[0]} frames)")
+        if not len(indices):
+            return np.zeros((0, *arr.shape[1:]), np.uint8)
+        return np.stack([np.asarray(arr[int(i)]) for i in indices])
+
+    def stats(self, array: str) -> dict[str, np.ndarray]:
+        """The per-episode statistics of `array` (`pipeline.stats`), as stored."""
+        keys = {k: schema.stats_key(array, k) for k in schema.STATS}
+        missing = [v for v in keys.values() if v not in self.group]
+        if missing:
+            raise StoreError(f"{self.path}: has no statistics for {array} ({missing[0]})")
+        return {k: self.read(v) for k, v in keys.items()}
+
+    def record(self) -> dict[str, Any]:
+        """What a derived store records of this one as its input (schema.ATTR_INPUTS)."""
+        source = self.attrs.get(schema.ATTR_SOURCE) or {}
+        return {
+            "path": str(self.path),
+            "kind": self.kind,
+            "producer": self.attrs.get(schema.ATTR_PRODUCER),
+            "params": self.attrs.get(schema.ATTR_PARAMS),
+            "source_sha256": source.get("sha256") if isinstance(source, dict) else None,
+            **(
+                {"models": self.attrs[schema.ATTR_MODELS]}
+                if schema.ATTR_MODELS in self.attrs
+                else {}
+            ),
+        }
 
     def iter_arrays(self) -> Iterator[tuple[str, zarr.Array]]:
         for name, node in sorted(self.group.members(max_depth=None)):

@@ -75,7 +75,7 @@ def test_kinds_select_their_section() -> None:
         ({"depth": {"batch_size": 0}}, "depth.batch_size is 0; it must be at least 1"),
         ({"segment": {"box_threshold": 1.5}}, "segment.box_threshold is 1.5; it must be between"),
         ({"depth": {"low": 0.9, "high": 0.1}}, "depth.low (0.9) must be below depth.high (0.1)"),
-        ({"ray": {"actors": 0}}, "ray.actors is 0; it must be at least 1"),
+        ({"ray": {"actors": 0}}, "ray.actors is 0; it must be between 1 and 1024"),
         (
             {"sources": {"b": {"kind": "bags", "path": "x", "fps": 0, "image_topic": "/c"}}},
             "sources.b.fps is 0.0; it must be between",

@@ -50,7 +50,7 @@ def dvc_repo(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_repro_imports_then_does_nothing(dvc_repo: Path, tmp_path: Path) -> None:
-    res = _run(dvc_repo, sys.executable, "-m", "dvc", "repro")
+    res = _run(dvc_repo, sys.executable, "-m", "dvc", "repro", "import")
     assert "Running stage 'import@scoop_rice'" in res.stdout
     assert "Running stage 'import@scoop_cereal'" in res.stdout
     assert "Running stage 'import@scoop_bags'" in res.stdout
@@ -74,18 +74,18 @@ def test_repro_imports_then_does_nothing(dvc_repo: Path, tmp_path: Path) -> None
         "robot0_agentview_left_image",
     ]
     lock = (dvc_repo / "dvc.lock").read_text()
-    again = _run(dvc_repo, sys.executable, "-m", "dvc", "repro")
+    again = _run(dvc_repo, sys.executable, "-m", "dvc", "repro", "import")
     assert "Running stage" not in again.stdout
     assert "up to date" in again.stdout
     assert (dvc_repo / "dvc.lock").read_text() == lock
 
 
 def test_param_change_reruns_only_its_stage(dvc_repo: Path) -> None:
-    _run(dvc_repo, sys.executable, "-m", "dvc", "repro")
+    _run(dvc_repo, sys.executable, "-m", "dvc", "repro", "import")
     params = yaml.safe_load((dvc_repo / "params.yaml").read_text())
     params["sources"]["scoop_cereal"]["filter_key"] = "valid"
     (dvc_repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    res = _run(dvc_repo, sys.executable, "-m", "dvc", "repro")
+    res = _run(dvc_repo, sys.executable, "-m", "dvc", "repro", "import")
     assert "Running stage 'import@scoop_cereal'" in res.stdout
     assert "Running stage 'import@scoop_rice'" not in res.stdout
     assert "Running stage 'import@scoop_bags'" not in res.stdout

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from pipeline import schema
 from pipeline.cli import main
 from pipeline.config import DepthConfig, ModelsConfig, SegmentConfig
 from pipeline.features import SpatialSemanticEncoder, fuse_masks, normalize_depth
@@ -231,7 +232,7 @@ def test_cli_features_on_a_store(
         w.append("agentview_image", frames)
         w.append("action", np.zeros((5, 2), np.float32))
         w.end_episode()
-        w.commit({})
+        w.commit(schema.provenance(params={}, source={}))
     out = tmp_path / "s.png"
     argv = ["features", str(store), "--prompt", PROMPT, "--out", str(out)]
     assert main([*argv, "--models-dir", str(tiny), "--frames", "0", "4"]) == 0

@@ -33,7 +33,7 @@ def _write(
             w.end_episode()
             start += n
         w.set_meta(schema.EPISODE_NAME, np.array([f"ep{i}" for i in range(len(episodes))]))
-        w.commit({"note": "test"})
+        w.commit(schema.provenance(params={}, source={}, note="test"))
     return img, vec
 
 
@@ -139,5 +139,5 @@ def test_rows_outside_an_episode_and_stale_leftovers(tmp_path: Path) -> None:
         w.append("action", np.zeros((3, 2), np.float32))
         w.end_episode()
         w.append("action", np.zeros((1, 2), np.float32))
-        w.commit({})
+        w.commit(schema.provenance(params={}, source={}))
     assert list(tmp_path.iterdir()) == []

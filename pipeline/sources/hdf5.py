@@ -22,6 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from pipeline import schema
+from pipeline.config import Hdf5SourceConfig, parse_section, to_dict
 from pipeline.errors import SourceError, StoreError
 from pipeline.sources.digest import BackgroundDigests
 from pipeline.store import StoreWriter
@@ -42,6 +43,9 @@ class Hdf5ImportReport:
     frames: int = 0
     cameras: list[str] = field(default_factory=list)
     lowdim: list[str] = field(default_factory=list)
+
+    def summary(self) -> str:
+        return f"{self.episodes} episodes, {self.frames} frames"
 
 
 @dataclass(frozen=True)
@@ -241,28 +245,29 @@ def _copy(writer: StoreWriter, name: str, ds: h5py.Dataset, dtype: np.dtype) -> 
         writer.append(name, np.asarray(ds[start : start + block], dtype=dtype))
 
 
-def import_hdf5(
-    src: str | Path,
+def import_source(
+    cfg: Hdf5SourceConfig,
     out: str | Path,
     *,
-    cameras: list[str] | None = None,
-    lowdim: list[str] | None = None,
-    filter_key: str | None = None,
+    inputs: Sequence[Path] | None = None,
     force: bool = False,
     progress: bool = False,
-    params: dict[str, Any] | None = None,
 ) -> Hdf5ImportReport:
     """Import a robomimic / RoboCasa HDF5 file into an 'imported' store at `out`.
 
+    The importer shape every source kind shares (`pipeline.sources.import_source`): the
+    source's config section, its input (`inputs`, default `cfg.path`), the output path.
     Cameras keep their obs key names and stay uint8 as stored; low-dim observations and
     actions become float32 (the documented cast). Raises SourceError / StoreError on bad input,
     in which case nothing is written.
     """
-    src, out = Path(src), Path(out)
+    if inputs is not None and len(inputs) != 1:
+        raise SourceError(f"an HDF5 source is one file; got {len(inputs)} inputs")
+    src, out = Path(inputs[0] if inputs else cfg.path), Path(out)
     if out.exists() and not force:
         raise StoreError(f"{out}: already exists; pass --force to replace it")
     with _open(src) as f, contextlib.closing(BackgroundDigests([src], str(src))) as digest:
-        plan = _plan(src, f, cameras, lowdim, filter_key)
+        plan = _plan(src, f, cfg.cameras, cfg.lowdim, cfg.filter_key)
         data = f["data"]
         report = Hdf5ImportReport(cameras=plan.cameras, lowdim=plan.lowdim)
         with StoreWriter(out, "imported", force=force) as writer:
@@ -296,20 +301,42 @@ def import_hdf5(
             writer.set_meta(schema.EPISODE_INSTRUCTION, np.array(plan.instructions))
             for key, indices in plan.filters.items():
                 writer.set_meta(f"{schema.FILTER_PREFIX}{key}", np.asarray(indices, dtype=np.int64))
-            attrs: dict[str, Any] = {
-                schema.ATTR_PARAMS: params
-                if params is not None
-                else {"cameras": cameras, "lowdim": lowdim, "filter_key": filter_key},
-                schema.ATTR_SOURCE: {
-                    "kind": "hdf5",
-                    "path": str(src),
-                    "sha256": digest.digests()[src.resolve()],
-                    "env_args": plan.env_args,
-                    "synthetic": bool(f.attrs.get("synthetic", False)),
-                },
-                "cameras": plan.cameras,
-                "lowdim": plan.lowdim,
+            source = {
+                "kind": "hdf5",
+                "path": str(src),
+                "sha256": digest.digests()[src.resolve()],
+                "env_args": plan.env_args,
+                "synthetic": bool(f.attrs.get("synthetic", False)),
             }
-            writer.commit(attrs)
+            writer.commit(
+                schema.provenance(
+                    params=to_dict(cfg), source=source, cameras=plan.cameras, lowdim=plan.lowdim
+                )
+            )
     report.episodes, report.frames = len(plan.demos), sum(plan.lengths)
     return report
+
+
+def import_hdf5(
+    src: str | Path,
+    out: str | Path,
+    *,
+    cameras: list[str] | None = None,
+    lowdim: list[str] | None = None,
+    filter_key: str | None = None,
+    force: bool = False,
+    progress: bool = False,
+) -> Hdf5ImportReport:
+    """`import_source` with the config given as keywords (validated as params.yaml's are)."""
+    cfg = parse_section(
+        Hdf5SourceConfig,
+        {
+            "kind": "hdf5",
+            "path": str(src),
+            "cameras": cameras,
+            "lowdim": lowdim,
+            "filter_key": filter_key,
+        },
+        "hdf5 import",
+    )
+    return import_source(cfg, out, force=force, progress=progress)

@@ -479,6 +479,9 @@ class BagImportReport:
     def dropped(self) -> int:
         return sum(e.dropped for e in self.episodes)
 
+    def summary(self) -> str:
+        return f"{len(self.episodes)} episodes, {self.frames} frames, {self.dropped} dropped"
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "frames": self.frames,
@@ -767,6 +770,20 @@ class _Sink:
         return img
 
 
+def import_source(
+    cfg: BagSourceConfig,
+    out: str | Path,
+    *,
+    inputs: Sequence[Path] | None = None,
+    force: bool = False,
+    progress: bool = False,
+) -> BagImportReport:
+    """The importer shape every source kind shares: config section, inputs (default
+    `cfg.path`: a bag or a folder of bags), output path."""
+    paths = [Path(p) for p in inputs] if inputs else [Path(cfg.path)]
+    return import_bags(paths, Path(out), cfg, force=force, progress=progress)
+
+
 def import_bags(
     paths: Sequence[Path],
     out: Path,
@@ -853,15 +870,16 @@ def _write(
         sha256 = combined_sha256([digests[f] for f in hasher.files])
         result = BagImportReport(out, episodes, sha256, arrays)
         writer.commit(
-            {
-                schema.ATTR_PARAMS: asdict(cfg),
-                schema.ATTR_SOURCE: {
+            schema.provenance(
+                params=asdict(cfg),
+                source={
                     "kind": "bags",
                     "paths": [str(b.path) for b in bags],
                     "sha256": result.sha256,
                 },
-                "import_report": result.to_dict(),
-            }
+                cameras=[cfg.image_key],
+                import_report=result.to_dict(),
+            )
         )
     log.info(
         "%s: %d episodes, %d frames (%d dropped)", out, len(episodes), result.frames, result.dropped

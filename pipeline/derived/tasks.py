@@ -1,0 +1,201 @@
+"""Model work over a store's frames, cut into tasks, run by an executor, written by the driver.
+
+A task is a frozen, picklable description (the input store's path, cameras, configs) whose
+`open()` loads the models once in whatever process runs it, Ray actor or this one, and returns
+a function from a `WorkItem` (a frame range inside one episode) to arrays. Workers read their
+own uint8 frames from the store, so only results travel back. `run_tasks` is the driver's
+loop: results come back in item order and are written episode by episode by the one writer,
+so no two writers ever touch a shard and memory follows one episode, not the dataset.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from tqdm import tqdm
+
+from pipeline import schema
+from pipeline.config import DepthConfig, ModelsConfig, SegmentConfig
+from pipeline.features import (
+    SpatialSemanticEncoder,
+    normalize_depth,
+    stored_depth,
+    stored_mask,
+)
+from pipeline.store import Store, StoreWriter
+
+Result = dict[str, np.ndarray]
+
+
+@dataclass(frozen=True)
+class WorkItem:
+    """Frames [start, stop) of episode `episode` (global frame indices of the input store)."""
+
+    episode: int
+    start: int
+    stop: int
+
+    @property
+    def frames(self) -> int:
+        return self.stop - self.start
+
+
+class Task(Protocol):
+    """A picklable description of model work; `open` builds the worker where it runs."""
+
+    def open(self) -> Callable[[WorkItem], Result]: ...
+
+
+class Executor(Protocol):
+    """Runs a task over items and yields the results in item order."""
+
+    def map(self, task: Task, items: Sequence[WorkItem]) -> Iterator[Result]: ...
+
+
+class LocalExecutor:
+    """Everything in this process, one item after another: tests, and small jobs without Ray."""
+
+    def map(self, task: Task, items: Sequence[WorkItem]) -> Iterator[Result]:
+        run = task.open()
+        for item in items:
+            yield run(item)
+
+
+def plan_items(store: Store, frames_per_task: int) -> list[WorkItem]:
+    """Each episode as one item, or several of at most `frames_per_task` frames."""
+    items = []
+    for i in range(store.n_episodes):
+        sl = store.episode_slice(i)
+        for start in range(sl.start, sl.stop, frames_per_task):
+            items.append(WorkItem(i, start, min(sl.stop, start + frames_per_task)))
+    return items
+
+
+def run_tasks(
+    executor: Executor,
+    task: Task,
+    items: Sequence[WorkItem],
+    writer: StoreWriter,
+    *,
+    finish: Callable[[Result], Result] | None = None,
+    desc: str,
+    progress: bool,
+) -> None:
+    """Write each episode's results, concatenated over its items, as it completes.
+
+    `finish` turns an episode's concatenated results into what is stored (per-episode depth
+    normalisation needs the whole episode).
+    """
+    bar = tqdm(total=sum(i.frames for i in items), desc=desc, unit="frame", disable=not progress)
+    parts: list[Result] = []
+    try:
+        for k, (item, result) in enumerate(zip(items, executor.map(task, items), strict=True)):
+            parts.append(result)
+            bar.update(item.frames)
+            if k + 1 == len(items) or items[k + 1].episode != item.episode:
+                episode = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+                writer.write_episode(finish(episode) if finish else episode)
+                parts = []
+    finally:
+        bar.close()
+
+
+class _Worker:
+    """Opens the input store and the encoder once; reads frames without holding the model.
+
+    An executor may call one worker from two threads: reading and decoding the next item's
+    frames then overlaps with inference on this one, which runs one at a time (`lock`).
+    """
+
+    def __init__(self, store: str, cameras: Sequence[str], encoder: SpatialSemanticEncoder):
+        self.store = Store(store, "imported")
+        self.cameras = list(cameras)
+        self.encoder = encoder
+        self.lock = threading.Lock()
+
+    def frames(self, item: WorkItem) -> dict[str, np.ndarray]:
+        return {c: np.asarray(self.store.array(c)[item.start : item.stop]) for c in self.cameras}
+
+
+@dataclass(frozen=True)
+class DepthTask:
+    """Depth-Anything-V2 disparity per camera; normalised per frame here, or left raw (float32)
+    for `normalize: episode`, which the driver applies to the whole episode (`finish_depth`)."""
+
+    store: str
+    cameras: tuple[str, ...]
+    models: ModelsConfig
+    depth: DepthConfig
+
+    def open(self) -> Callable[[WorkItem], Result]:
+        worker = _Worker(
+            self.store, self.cameras, SpatialSemanticEncoder(self.models, None, self.depth)
+        )
+        cfg = self.depth
+
+        def run(item: WorkItem) -> Result:
+            frames = worker.frames(item)
+            out = {}
+            with worker.lock:
+                for cam, rgb in frames.items():
+                    disparity = worker.encoder.disparity(rgb)
+                    if cfg.normalize == "frame":
+                        z = normalize_depth(disparity, "frame", cfg.low, cfg.high)
+                        out[schema.depth_key(cam)] = stored_depth(z)
+                    else:
+                        out[schema.depth_key(cam)] = disparity
+            return out
+
+        return run
+
+
+def finish_depth(cfg: DepthConfig) -> Callable[[Result], Result] | None:
+    """The driver's per-episode step for depth: per-episode normalisation, if asked for."""
+    if cfg.normalize == "frame":
+        return None
+
+    def finish(episode: Result) -> Result:
+        return {
+            k: stored_depth(normalize_depth(v, "episode", cfg.low, cfg.high))
+            for k, v in episode.items()
+        }
+
+    return finish
+
+
+@dataclass(frozen=True)
+class SegmentTask:
+    """Grounded-SAM2 per camera: the fused mask (uint8, z_f * 255) and the detections."""
+
+    store: str
+    cameras: tuple[str, ...]
+    models: ModelsConfig
+    segment: SegmentConfig
+    prompt: str
+
+    def open(self) -> Callable[[WorkItem], Result]:
+        worker = _Worker(
+            self.store, self.cameras, SpatialSemanticEncoder(self.models, self.segment, None)
+        )
+
+        def run(item: WorkItem) -> Result:
+            frames = worker.frames(item)
+            out: Result = {}
+            with worker.lock:
+                for cam, rgb in frames.items():
+                    res = worker.encoder.masks(rgb, self.prompt)
+                    out[schema.mask_key(cam)] = stored_mask(res.mask)
+                    keys = schema.detection_keys(cam)
+                    out[keys["boxes"]] = res.boxes
+                    out[keys["scores"]] = res.scores
+                    out[keys["labels"]] = res.labels
+                    out[keys["count"]] = res.counts
+                    if res.per_class is not None:
+                        out[schema.per_class_key(cam)] = stored_mask(res.per_class)
+            return out
+
+        return run

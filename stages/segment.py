@@ -1,0 +1,15 @@
+"""DVC stage segment@<variant>: Grounded-SAM2 with the variant's prompt -> a mask store.
+
+    python stages/segment.py VARIANT --imported data/imported/SOURCE.zarr \
+        --out data/features/VARIANT/mask.zarr
+
+Reads `variants.<VARIANT>`, `segment.*`, the detector and segmenter models and `ray.*`; runs on
+Ray, as `s2 segment` does. Errors are one line on stderr, exit status 2 (pipeline/run_stage.py).
+"""
+
+import sys
+
+from pipeline.run_stage import main
+
+if __name__ == "__main__":
+    sys.exit(main("segment", doc=__doc__))
