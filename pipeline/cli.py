@@ -172,7 +172,7 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
 
 def _registrars() -> list[Callable[[Groups], None]]:
     regs: list[Callable[[Groups], None]] = [_register_core]
-    for module in ("pipeline.cli_bags", "pipeline.cli_models"):
+    for module in ("pipeline.cli_bags", "pipeline.cli_models", "pipeline.cli_pipeline"):
         try:
             mod = __import__(module, fromlist=["register"])
         except ModuleNotFoundError as exc:

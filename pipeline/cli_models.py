@@ -159,25 +159,18 @@ def read_store_frames(
     from pipeline.store import Store
 
     store = Store(path)
-    cams = [
-        k
-        for k in store.data_keys()
-        if (a := store.array(k)).ndim == 4 and a.shape[-1] == 3 and a.dtype == np.uint8
-    ]
+    cams = store.cameras()
     if camera is None:
         if not cams:
             raise StoreError(f"{path}: has no (T,H,W,3) uint8 camera array")
         camera = cams[0]
-    elif camera not in cams:
-        raise StoreError(f"{path}: no camera array {camera!r}; it has {', '.join(cams) or 'none'}")
-    arr = store.array(camera)
-    n = arr.shape[0]
+    n = store.array(camera).shape[0] if camera in cams else 0
     if frames is None:
         frames = sorted({int(i) for i in np.linspace(0, n - 1, min(4, n))})
     bad = [i for i in frames if not 0 <= i < n]
-    if bad:
+    if camera in cams and bad:
         raise ConfigError(f"--frames {bad[0]} is out of range: {path}:{camera} has {n} frames")
-    return np.stack([np.asarray(arr[i]) for i in frames]), frames, camera
+    return store.frames(camera, frames), frames, camera
 
 
 def _cmd_features(args: argparse.Namespace) -> int:
@@ -228,25 +221,13 @@ def _label(classes: list[str], index: int) -> str:
     return classes[index] if 0 <= index < len(classes) else "?"
 
 
-# A small perceptual colour map (viridis anchors) for depth: near is bright.
-_VIRIDIS = np.array(
-    [[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], np.float32
-)
-
-
-def colorize(depth: np.ndarray) -> np.ndarray:
-    """(H,W) in [0,1] → (H,W,3) uint8."""
-    x = np.clip(depth, 0, 1) * (len(_VIRIDIS) - 1)
-    i = np.minimum(x.astype(int), len(_VIRIDIS) - 2)
-    t = (x - i)[..., None]
-    return ((1 - t) * _VIRIDIS[i] + t * _VIRIDIS[i + 1]).astype(np.uint8)
-
-
 def render(
     frames: np.ndarray, mask: np.ndarray, depth: np.ndarray, result: Any, *, smoke: bool
 ) -> Any:
     """One row per frame: RGB | RGB dimmed with the mask in red, boxes and labels | depth."""
     from PIL import Image, ImageDraw
+
+    from pipeline.preview import colorize, overlay
 
     n, h, w = frames.shape[:3]
     scale = max(1, -(-256 // h))  # small camera frames are enlarged so labels stay legible
@@ -257,10 +238,7 @@ def render(
     if smoke:
         draw.text((2, 1), "SMOKE MODELS - NOT MEANINGFUL", fill=(255, 64, 64))
     for i in range(n):
-        rgb = frames[i].astype(np.float32)
-        m = mask[i][..., None]
-        over = rgb * (1 - 0.6 * m) * 0.7 + m * 0.6 * np.array([255, 40, 40], np.float32)
-        panels = [frames[i], over.clip(0, 255).astype(np.uint8), colorize(depth[i])]
+        panels = [frames[i], overlay(frames[i], mask[i]), colorize(depth[i])]
         y0 = banner + i * sh
         for j, panel in enumerate(panels):
             im = Image.fromarray(panel).resize((sw, sh), Image.Resampling.NEAREST)

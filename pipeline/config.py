@@ -162,8 +162,11 @@ class RayConfig:
     `num_gpus_per_actor` GPUs; Ray would then run torch on `cpus_per_actor` threads, so the
     thread count is set explicitly: `threads_per_actor` (null: the node's cores / actors).
     Episodes are cut into tasks of at most `frames_per_task` frames, which bounds memory.
+    `enabled: false` runs the models in the stage's own process instead (no Ray start-up: small
+    jobs, laptops, tests); the stores are the same bytes either way.
     """
 
+    enabled: bool = True
     address: str | None = None
     num_gpus_per_actor: float = field(default=0, metadata={"range": (0.0, None)})
     actors: int = field(default=1, metadata={"range": (1, 1024)})

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from types import TracebackType
@@ -25,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline import errors
 from pipeline.config import RayConfig
 from pipeline.derived.tasks import Result, Task, WorkItem
 from pipeline.errors import S2Error
@@ -91,6 +93,7 @@ class RayExecutor:
                 address=self.cfg.address,
                 include_dashboard=False,
                 logging_level=logging.WARNING,
+                log_to_driver=False,  # workers' errors come back as exceptions, said once
                 runtime_env={"env_vars": env},
             )
         except Exception as exc:  # ConnectionError, RuntimeError, ValueError, ...
@@ -127,9 +130,9 @@ class RayExecutor:
 
         if not items:
             return
-        for handler in logging.getLogger("ray.data").handlers:  # its console: plans, timings
-            if not isinstance(handler, logging.FileHandler):
-                handler.setLevel(logging.ERROR)
+        for handler in logging.getLogger("ray.data").handlers:  # its console: plans, timings,
+            if not isinstance(handler, logging.FileHandler):  # errors we report ourselves
+                handler.setLevel(logging.CRITICAL)
         ctx = DataContext.get_current()
         ctx.execution_options.preserve_order = True
         ctx.enable_progress_bars = False  # the stage draws its own, in frames
@@ -160,8 +163,26 @@ class RayExecutor:
                         raise RayError(f"Ray returned item {batch['index'][row]}, not {expected}")
                     expected += 1
                     yield {k: v[row] for k, v in batch.items() if k != "index"}
-        except ray.exceptions.RayTaskError as exc:
-            cause = exc.cause if isinstance(exc.cause, BaseException) else None
-            if isinstance(cause, S2Error):
-                raise type(cause)(str(cause)) from None
+        except S2Error:
             raise
+        except Exception as exc:  # RayTaskError, ActorDiedError, ... around the real cause
+            raise _user_error(exc) from None
+
+
+def _user_error(exc: BaseException) -> S2Error:
+    """The S2Error a worker raised (bad input found in the worker), else one line on Ray."""
+    seen: BaseException | None = exc
+    while seen is not None:
+        cause = getattr(seen, "cause", None)
+        if isinstance(cause, S2Error):
+            return type(cause)(str(cause))
+        seen = cause if isinstance(cause, BaseException) else seen.__cause__
+    text = str(exc)
+    found = re.findall(r"pipeline\.errors\.(\w+): (.+)", text)
+    if found:
+        name, message = found[-1]
+        cls = getattr(errors, name, None)
+        if isinstance(cls, type) and issubclass(cls, S2Error):
+            return cls(message.strip())
+    first = next((ln.strip() for ln in text.splitlines() if ln.strip()), type(exc).__name__)
+    return RayError(f"Ray: the task failed ({type(exc).__name__}: {first[:200]})")

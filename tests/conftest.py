@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -103,3 +103,17 @@ def run_cli(capsys: pytest.CaptureFixture[str]) -> Callable[..., tuple[int, str,
         return rc, out.out, out.err
 
     return run
+
+
+@pytest.fixture(scope="session")
+def ray_head() -> Iterator[Any]:
+    """One Ray cluster (a head with 2 CPUs on 127.0.0.1) for the whole test run, stopped by pid.
+
+    Stage subprocesses reach it through RAY_ADDRESS, in-process code through its address."""
+    from tests.ray_cluster import RayCluster
+
+    cluster = RayCluster(head_cpus=2)
+    try:
+        yield cluster
+    finally:
+        cluster.stop()

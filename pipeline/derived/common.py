@@ -11,7 +11,14 @@ from typing import Any
 from pipeline import schema
 from pipeline.config import RayConfig
 from pipeline.derived import StageReport
-from pipeline.derived.tasks import Executor, Result, Task, plan_items, run_tasks
+from pipeline.derived.tasks import (
+    Executor,
+    LocalExecutor,
+    Result,
+    Task,
+    plan_items,
+    run_tasks,
+)
 from pipeline.errors import ConfigError, StoreError
 from pipeline.features import SMOKE_WARNING
 from pipeline.store import Store, StoreWriter
@@ -38,9 +45,10 @@ def select_cameras(store: Store, asked: Sequence[str] | None, where: str) -> lis
 
 @contextlib.contextmanager
 def executor_for(ray: RayConfig, given: Executor | None) -> Iterator[Executor]:
-    """The executor given, else Ray (started here and shut down on the way out, error or not)."""
-    if given is not None:
-        yield given
+    """The executor given, else Ray (started here and shut down on the way out, error or not),
+    or this process when `ray.enabled` is false."""
+    if given is not None or not ray.enabled:
+        yield given if given is not None else LocalExecutor()
         return
     from pipeline.distributed import RayExecutor
 

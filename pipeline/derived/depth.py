@@ -16,6 +16,7 @@ from pipeline.derived import StageReport
 from pipeline.derived.common import executor_for, run_model_stage, select_cameras
 from pipeline.derived.tasks import DepthTask, Executor, finish_depth
 from pipeline.features import SpatialSemanticEncoder
+from pipeline.models.loading import absolute
 from pipeline.store import Store
 
 
@@ -33,7 +34,7 @@ def build_depth(
     cameras = select_cameras(store, None, "depth")
     encoder = SpatialSemanticEncoder(cfg.models, None, cfg.depth)
     models = encoder.provenance(("depth",))["models"]  # resolves: missing weights fail here
-    task = DepthTask(str(imported), tuple(cameras), cfg.models, cfg.depth)
+    task = DepthTask(str(imported.resolve()), tuple(cameras), absolute(cfg.models), cfg.depth)
     attrs = schema.provenance(
         params={"depth": to_dict(cfg.depth)},
         source=store.attrs.get(schema.ATTR_SOURCE, {}),

@@ -16,6 +16,7 @@ from pipeline.derived import StageReport
 from pipeline.derived.common import executor_for, run_model_stage, select_cameras
 from pipeline.derived.tasks import Executor, Result, SegmentTask
 from pipeline.features import SpatialSemanticEncoder, normalize_prompt, prompt_classes
+from pipeline.models.loading import absolute
 from pipeline.store import Store
 
 
@@ -35,7 +36,9 @@ def build_masks(
     cameras = select_cameras(store, cfg.cameras, f"variants.{cfg.variant}.cameras")
     encoder = SpatialSemanticEncoder(cfg.models, cfg.segment, None)
     models = encoder.provenance(("detector", "segmenter"))["models"]
-    task = SegmentTask(str(imported), tuple(cameras), cfg.models, cfg.segment, prompt)
+    task = SegmentTask(
+        str(imported.resolve()), tuple(cameras), absolute(cfg.models), cfg.segment, prompt
+    )
     attrs = schema.provenance(
         params={
             "variant": cfg.variant,

@@ -10,6 +10,7 @@ through exactly this code.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -55,6 +56,19 @@ def model_ref(models: ModelsConfig, role: Role) -> ModelRef:
         return ModelRef(str(Path(models.dir) / role), "local")
     ref: ModelRef = getattr(models, role)
     return ref
+
+
+def absolute(models: ModelsConfig) -> ModelsConfig:
+    """The same models with local folders as absolute paths, for workers that run elsewhere
+    (a Ray worker's current folder is not the driver's)."""
+    changes: dict[str, Any] = {}
+    if models.dir is not None:
+        changes["dir"] = str(Path(models.dir).expanduser().resolve())
+    for role in ROLES:
+        ref: ModelRef = getattr(models, role)
+        if _looks_like_dir(ref.id):
+            changes[role] = ModelRef(str(Path(ref.id).expanduser().resolve()), ref.revision)
+    return dataclasses.replace(models, **changes)
 
 
 def resolve(models: ModelsConfig, role: Role) -> ResolvedModel:

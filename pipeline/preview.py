@@ -1,0 +1,208 @@
+"""Pictures of what a dataset holds: RGB | mask over RGB | depth, so a person sees at a glance
+whether a prompt works. A grid of frames to PNG, or one episode to MP4.
+
+The store may be a dataset (its RGB comes from the imported store its provenance names), a
+mask or depth store, or an imported store (RGB only). Everything drawn comes from the stores,
+none of it from the models, so a preview shows exactly what a policy will train on.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import schema
+from pipeline.errors import ConfigError, StoreError
+from pipeline.store import Store
+
+# A small perceptual colour map (viridis anchors) for depth: near is bright.
+_VIRIDIS = np.array(
+    [[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], np.float32
+)
+RED = np.array([255, 40, 40], np.float32)
+MIN_SIDE = 192  # small frames are enlarged to this so labels stay legible
+
+
+def colorize(depth: np.ndarray) -> np.ndarray:
+    """(H,W) in [0,1] → (H,W,3) uint8."""
+    x = np.clip(np.nan_to_num(depth.astype(np.float32)), 0, 1) * (len(_VIRIDIS) - 1)
+    i = np.minimum(x.astype(int), len(_VIRIDIS) - 2)
+    t = (x - i)[..., None]
+    return ((1 - t) * _VIRIDIS[i] + t * _VIRIDIS[i + 1]).astype(np.uint8)
+
+
+def overlay(rgb: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """The frame dimmed, the mask (H,W in [0,1]) painted red over it."""
+    m = np.clip(mask.astype(np.float32), 0, 1)[..., None]
+    out = rgb.astype(np.float32) * (1 - 0.6 * m) * 0.7 + m * 0.6 * RED
+    return out.clip(0, 255).astype(np.uint8)
+
+
+@dataclass
+class Panels:
+    """What is drawn for a set of frames: any of the three may be missing from a store."""
+
+    rgb: np.ndarray | None  # (n, H, W, 3) uint8
+    mask: np.ndarray | None  # (n, H, W) float in [0, 1]
+    depth: np.ndarray | None  # (n, H, W) float in [0, 1]
+    titles: list[str]
+    notes: list[str]  # prompt, smoke warning, ...
+
+    def row(self, i: int) -> list[np.ndarray]:
+        shape = next(a.shape[1:3] for a in (self.rgb, self.mask, self.depth) if a is not None)
+        rgb = self.rgb[i] if self.rgb is not None else np.zeros((*shape, 3), np.uint8)
+        row = [rgb]
+        if self.mask is not None:
+            row.append(overlay(rgb, self.mask[i]))
+        if self.depth is not None:
+            row.append(colorize(self.depth[i]))
+        return row
+
+
+class PreviewSource:
+    """Finds the RGB, mask and depth arrays behind a store, for one camera."""
+
+    def __init__(self, path: Path, camera: str | None = None, imported: Path | None = None) -> None:
+        self.store = Store(path)
+        kind = self.store.kind
+        self.rgb_store = self.store if kind == "imported" else self._imported(imported)
+        cams = list(self.store.attrs.get(schema.ATTR_CAMERAS) or [])
+        if kind == "imported":
+            cams = self.store.cameras()
+        if not cams:
+            raise StoreError(f"{path}: names no camera to preview")
+        if camera is not None and camera not in cams:
+            raise ConfigError(f"--camera {camera!r}: {path} has {', '.join(cams)}")
+        self.camera = camera or cams[0]
+        self.notes = []
+        if self.store.attrs.get("prompt"):
+            self.notes.append(f"prompt {self.store.attrs['prompt']!r}")
+        if self.store.attrs.get(schema.ATTR_SMOKE):
+            self.notes.append("SMOKE MODELS - NOT MEANINGFUL")
+
+    def _imported(self, given: Path | None) -> Store | None:
+        if given is not None:
+            return Store(given, "imported")
+        record = (self.store.attrs.get(schema.ATTR_INPUTS) or {}).get("imported") or {}
+        where = record.get("path")
+        if where and (Path(where) / "zarr.json").is_file():
+            return Store(where, "imported")
+        return None  # previews without RGB rather than fail: masks and depth still show
+
+    def panels(self, indices: list[int]) -> Panels:
+        s, cam, kind = self.store, self.camera, self.store.kind
+
+        def rows(key: str) -> np.ndarray:
+            arr = s.array(key)
+            return np.stack([np.asarray(arr[int(i)]) for i in indices]).astype(np.float32)
+
+        rgb = self.rgb_store.frames(cam, indices) if self.rgb_store is not None else None
+        mask = depth = None
+        if kind == "dataset":
+            z = rows(schema.spatial_semantic_key(cam))
+            mask, depth = z[:, 0], z[:, 1]
+        elif kind == "mask":
+            mask = rows(schema.mask_key(cam)) / np.float32(schema.MASK_SCALE)
+        elif kind == "depth":
+            depth = rows(schema.depth_key(cam))
+        ends = s.episode_ends
+        names = s.episode_names
+        titles = []
+        for i in indices:
+            ep = int(np.searchsorted(ends, i, side="right"))
+            start = int(ends[ep - 1]) if ep else 0
+            titles.append(f"{names[ep] or f'episode {ep}'} t={i - start}")
+        return Panels(rgb, mask, depth, titles, self.notes)
+
+
+def grid_indices(store: Store, frames: int) -> list[int]:
+    """`frames` indices spread over the episodes: first, middle and last frames of each."""
+    if store.n_frames == 0:
+        raise StoreError(f"{store.path}: has no frames to preview")
+    n = min(frames, store.n_frames)
+    return sorted({round(float(x)) for x in np.linspace(0, store.n_frames - 1, n)})
+
+
+def _canvas(rows: list[list[np.ndarray]], titles: list[str], notes: list[str]) -> np.ndarray:
+    from PIL import Image, ImageDraw
+
+    h, w = rows[0][0].shape[:2]
+    scale = max(1, -(-MIN_SIDE // h))
+    sh, sw, top = h * scale, w * scale, 14
+    banner = 14 if notes else 0
+    canvas = Image.new("RGB", (len(rows[0]) * sw, banner + len(rows) * (sh + top)), (0, 0, 0))
+    draw = ImageDraw.Draw(canvas)
+    if notes:
+        colour = (255, 64, 64) if any("SMOKE" in n for n in notes) else (230, 230, 230)
+        draw.text((2, 1), " | ".join(notes), fill=colour)
+    for r, (row, title) in enumerate(zip(rows, titles, strict=True)):
+        y = banner + r * (sh + top)
+        draw.text((2, y + 1), title, fill=(230, 230, 230))
+        for c, panel in enumerate(row):
+            im = Image.fromarray(panel).resize((sw, sh), Image.Resampling.NEAREST)
+            canvas.paste(im, (c * sw, y + top))
+    return np.asarray(canvas)
+
+
+def write_png(source: PreviewSource, out: Path, frames: int = 8) -> list[int]:
+    """A grid of `frames` frames to `out` (PNG); returns the frame indices drawn."""
+    from PIL import Image
+
+    if out.suffix.lower() != ".png":
+        raise ConfigError(f"--out {out}: a grid preview is a .png (a video: --episode N, .mp4)")
+    indices = grid_indices(source.store, frames)
+    p = source.panels(indices)
+    picture = _canvas([p.row(i) for i in range(len(indices))], p.titles, p.notes)
+    _atomic(out, lambda tmp: Image.fromarray(picture).save(tmp, format="PNG"))
+    return indices
+
+
+def write_mp4(source: PreviewSource, out: Path, episode: int, fps: float = 10.0) -> int:
+    """Episode `episode` as an MP4 video, one preview row per frame; returns the frame count."""
+    import cv2
+
+    if out.suffix.lower() != ".mp4":
+        raise ConfigError(f"--out {out}: an episode preview is an .mp4")
+    store = source.store
+    if not 0 <= episode < store.n_episodes:
+        raise ConfigError(f"--episode {episode}: {store.path} has {store.n_episodes} episodes")
+    sl = store.episode_slice(episode)
+
+    def write(tmp: Path) -> None:
+        writer = None
+        try:
+            for start in range(sl.start, sl.stop, 64):  # bounded memory: 64 frames at a time
+                indices = list(range(start, min(sl.stop, start + 64)))
+                p = source.panels(indices)
+                for i in range(len(indices)):
+                    img = _canvas([p.row(i)], [p.titles[i]], p.notes)
+                    img = img[: img.shape[0] // 2 * 2, : img.shape[1] // 2 * 2]  # even sides
+                    if writer is None:
+                        fourcc = cv2.VideoWriter.fourcc(*"mp4v")
+                        writer = cv2.VideoWriter(str(tmp), fourcc, fps, img.shape[1::-1])
+                        if not writer.isOpened():
+                            raise StoreError(f"{out}: OpenCV cannot write MP4 video here")
+                    writer.write(np.ascontiguousarray(img[..., ::-1]))
+        finally:
+            if writer is not None:
+                writer.release()
+
+    _atomic(out, write, suffix=".mp4")
+    return sl.stop - sl.start
+
+
+def _atomic(out: Path, write: Callable[[Path], None], suffix: str = ".png") -> None:
+    """Write through a temporary sibling, renamed into place: no half-written picture."""
+    import os
+
+    if not out.parent.is_dir():
+        raise ConfigError(f"--out {out}: folder {out.parent} does not exist")
+    tmp = out.with_name(f".{out.stem}.partial{suffix}")
+    try:
+        write(tmp)
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
