@@ -254,6 +254,9 @@ def source_stage(params: Params, source: str, origin: str = "params.yaml") -> So
     return params.sources[source]
 
 
+_SINGULAR = {"sources": "source", "variants": "variant", "experiments": "experiment"}
+
+
 def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
 
@@ -291,7 +294,8 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
         if not isinstance(value, dict):
             raise ConfigError(f"{where} must be a mapping, got {value!r}")
         return {
-            check_name(k, where): _convert(args[1], v, f"{where}.{k}") for k, v in value.items()
+            check_name(k, _SINGULAR.get(where, where)): _convert(args[1], v, f"{where}.{k}")
+            for k, v in value.items()
         }
     if dataclasses.is_dataclass(tp):
         return _build(tp, value, where)

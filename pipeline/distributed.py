@@ -184,5 +184,10 @@ def _user_error(exc: BaseException) -> S2Error:
         cls = getattr(errors, name, None)
         if isinstance(cls, type) and issubclass(cls, S2Error):
             return cls(message.strip())
-    first = next((ln.strip() for ln in text.splitlines() if ln.strip()), type(exc).__name__)
-    return RayError(f"Ray: the task failed ({type(exc).__name__}: {first[:200]})")
+    # Not a user error: name the worker's own exception (its last "XError: ..." line).
+    raised = re.findall(r"^(\w+(?:Error|Exception|Interrupt)): (.*)$", text, re.M)
+    what = ": ".join(raised[-1]) if raised else text.strip().splitlines()[0] if text else ""
+    return RayError(
+        f"Ray: a worker failed: {what[:300] or type(exc).__name__} (--debug or the "
+        "Ray logs show where)"
+    )

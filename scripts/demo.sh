@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The main job on the embedded default: synthetic sample recordings and tiny offline models ->
-# `dvc repro` -> stores, then `s2 inspect` of every result and a feature preview per variant.
+# `dvc repro` (import, depth, masks, datasets for every source and variant) -> a description of
+# every dataset, the variants' status and a preview per variant in previews/.
 # Creates and uses .venv at the repository root.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -12,16 +13,17 @@ mkdir -p data/raw
 [ -f data/raw/scoop_rice.hdf5 ] || s2 sample hdf5 data/raw/scoop_rice.hdf5 --instance rice --demos 8 --seed 1
 [ -f data/raw/scoop_cereal.hdf5 ] || s2 sample hdf5 data/raw/scoop_cereal.hdf5 --instance cereal --demos 8 --seed 2
 [ -d data/raw/scoop_bags ] || s2 sample bags data/raw/scoop_bags --instance rice --seed 3
-# Randomly initialised models of the real architectures: the demo runs offline, and says that
-# its masks and depth are not meaningful. Real weights: `s2 models download` (see README).
-[ -f models/tiny/detector/config.json ] || s2 models tiny models/tiny
+# Randomly initialised models of the real architectures in weights/ (params.yaml models.dir):
+# the demo runs offline, and says that its masks and depth are not meaningful. Real weights:
+# `s2 models download --dir weights` where a network exists (see README).
+[ -f weights/detector/config.json ] || s2 models tiny weights
 dvc repro
-for store in data/imported/*.zarr; do
-  s2 inspect "$store"
+for store in data/imported/*.zarr data/datasets/*.zarr; do
+  s2 inspect "$store" | head -n 12
 done
+s2 variant list
 mkdir -p previews
-s2 features data/imported/scoop_rice.zarr --prompt "rice. bowl." --frames 0 20 40 --camera robot0_eye_in_hand_image \
-  --models-dir models/tiny --out previews/rice.png
-s2 features data/imported/scoop_cereal.zarr --prompt "cereal. bowl." --frames 0 20 40 --camera robot0_eye_in_hand_image \
-  --models-dir models/tiny --out previews/cereal.png
-echo "demo done: stores in data/imported/, previews in previews/ (smoke models: not meaningful)"
+for dataset in data/datasets/*.zarr; do
+  s2 preview "$dataset" --out "previews/$(basename "$dataset" .zarr).png"
+done
+echo "demo done: datasets in data/datasets/, previews in previews/ (smoke models: not meaningful)"

@@ -76,5 +76,6 @@ def build_masks(
             force=force,
             progress=progress,
         )
-    report.counts["frames without detection"] = sum(empty.values())
+    for cam, n in empty.items():
+        report.counts[f"{cam} frames without detection"] = n
     return report

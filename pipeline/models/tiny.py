@@ -21,7 +21,8 @@ from pipeline.models.grounded_sam2 import IMAGENET_MEAN, IMAGENET_STD
 from pipeline.models.loading import ROLES, SMOKE_MARKER, Role
 
 SAM2_SIZE = 256  # tiny SAM2 input side (the real model's is 1024)
-DINO_SIZE = 64  # tiny Grounding DINO shortest edge (real: 800)
+DINO_SIZE = 128  # tiny Grounding DINO shortest edge (real: 800); at 64 its coarsest map is
+# 1x1, and GroupNorm refuses a batch of one frame there
 DEPTH_SIZE = 56  # tiny Depth-Anything input (real: 518); a multiple of the patch size 14
 
 
