@@ -66,6 +66,26 @@ class ModelsConfig:
     dir: str | None = None
 
 
+ImageCodec = Literal["lz4", "zstd", "jpegxl", "h264"]
+
+
+@dataclass(frozen=True)
+class StorageConfig:
+    """How an import stores its camera frames (README, "Storage and codecs", has the figures).
+
+    `images`: `jpegxl` lossless JPEG-XL (the default: about half the raw size on camera frames);
+    `zstd` Blosc zstd with bit shuffling (lossless, opens with zarr alone); `lz4` Blosc lz4
+    (lossless, fastest, barely compresses noisy frames); `h264` H.264 in RGB at `crf`, lossy, for
+    camera frames only: masks, depth, low-dim and actions are always stored losslessly.
+    `chunk_frames`: frames per chunk (null: the layout's rule; h264 codes each chunk as one
+    group of pictures).
+    """
+
+    images: ImageCodec = "jpegxl"
+    crf: int = field(default=14, metadata={"range": (0, 51)})  # h264: 0 lossless .. 51 worst
+    chunk_frames: int | None = field(default=None, metadata={"range": (1, 1024)})
+
+
 @dataclass(frozen=True)
 class Hdf5SourceConfig:
     """A robomimic / RoboCasa HDF5 file."""
@@ -75,6 +95,7 @@ class Hdf5SourceConfig:
     cameras: list[str] | None = None  # None: every obs/*_image key
     lowdim: list[str] | None = None  # None: every other obs/* key
     filter_key: str | None = None  # import only this mask/<key> subset
+    storage: StorageConfig = StorageConfig()  # how the camera frames are stored
 
 
 @dataclass(frozen=True)
@@ -103,6 +124,7 @@ class BagSourceConfig:
     )  # seconds a stream may be stale at a grid time
     on_gap: Literal["drop", "fail"] = "drop"
     on_bad_stamp: Literal["log", "fail"] = "log"  # invalid header stamps: use log time, or fail
+    storage: StorageConfig = StorageConfig()  # how the camera frames are stored
 
 
 SourceConfig = Hdf5SourceConfig | BagSourceConfig

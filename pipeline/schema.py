@@ -36,6 +36,7 @@ ATTR_INPUTS = "inputs"  # derived stores: role -> what the input store was (see 
 ATTR_MODELS = "models"  # derived stores: role -> {"id", "revision", "weights_sha256", "smoke"}
 ATTR_CAMERAS = "cameras"  # the camera keys (imported) or the cameras a derived store covers
 ATTR_SMOKE = "smoke_models"  # True when any model behind the store was a tiny random one
+ATTR_STORAGE = "storage"  # array -> {"codec", "lossy", "chunk_rows"}: how the writer stored it
 
 # Per-camera arrays of derived stores are named after the camera, as robomimic names depth
 # observations (`robot0_eye_in_hand_image` -> `robot0_eye_in_hand_depth`).
@@ -43,6 +44,8 @@ CAMERA_SUFFIXES = ("_image", "_rgb")
 DEPTH_DTYPE = np.dtype(np.float16)  # z_d in [0, 1]: 11 significant bits, half of float32
 MASK_DTYPE = np.dtype(np.uint8)  # z_f in [0, 1], scaled to 0..255
 MASK_SCALE = 255
+# An array whose name contains one of these is never a camera's frames, whatever its shape.
+NOT_CAMERA_WORDS = ("depth", "mask", "segmentation", "spatial_semantic", "action")
 SPATIAL_SEMANTIC_DTYPE = np.dtype(np.float16)  # dataset: (T, C, H, W), channels in [0, 1]
 CHANNELS = ("mask", "depth")  # the spatial-semantic channels, in this order
 
@@ -53,6 +56,11 @@ MAX_SHARD_ROWS = 65536
 VECTOR_CHUNK_ROWS = (
     1024  # low-dim rows per chunk: one frame a chunk would cost more index than data
 )
+# Image and map chunks: zarr-python costs ~0.5 ms per chunk read, so small frames are grouped up to
+# the trainer's 16-frame window; a frame of more than CHUNK_BYTES is a chunk of its own, because
+# decoding it costs more than zarr's per-chunk overhead (benchmarks/storage.py measures both).
+WINDOW_FRAMES = 16
+CHUNK_BYTES = 2**20
 
 
 @dataclass(frozen=True)
@@ -63,13 +71,33 @@ class Layout:
     shard_rows: int
 
 
-def layout_for(row_shape: tuple[int, ...], dtype: np.dtype) -> Layout:
-    """Images and maps (a row of 2+ dims) get one frame per chunk; vectors get row blocks."""
+def layout_for(
+    row_shape: tuple[int, ...], dtype: np.dtype, chunk_rows: int | None = None
+) -> Layout:
+    """Images and maps (a row of 2+ dims) get chunks of up to WINDOW_FRAMES frames and about
+    CHUNK_BYTES (at least one frame); vectors get row blocks. `chunk_rows` overrides the rule."""
     row_bytes = max(1, math.prod(row_shape) * np.dtype(dtype).itemsize)
-    chunk_rows = 1 if len(row_shape) >= 2 else VECTOR_CHUNK_ROWS
+    if chunk_rows is None:
+        if len(row_shape) >= 2:
+            chunk_rows = max(1, min(WINDOW_FRAMES, CHUNK_BYTES // row_bytes))
+        else:
+            chunk_rows = VECTOR_CHUNK_ROWS
     chunks_per_shard = max(1, SHARD_BYTES // (row_bytes * chunk_rows))
     shard_rows = min(chunks_per_shard * chunk_rows, max(MAX_SHARD_ROWS, chunk_rows))
     return Layout(chunk_rows=chunk_rows, shard_rows=shard_rows)
+
+
+def is_camera_array(kind: str, name: str, row_shape: tuple[int, ...], dtype: np.dtype) -> bool:
+    """A camera's frames: uint8 (H, W, 3) rows of an imported store, and nothing else (a depth or
+    mask map, an action, anything of a derived store). Only these may ever be stored lossily."""
+    base = name.rsplit("/", 1)[-1]
+    return (
+        kind == "imported"
+        and np.dtype(dtype) == np.uint8
+        and len(row_shape) == 3
+        and row_shape[-1] == 3
+        and not any(word in base for word in NOT_CAMERA_WORDS)
+    )
 
 
 def camera_base(camera: str) -> str:

@@ -21,36 +21,26 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Literal
+from typing import Any
 
 import google_crc32c
-import numcodecs
 import numpy as np
 import zarr
-from zarr.codecs import BloscCodec
 
-from pipeline import __version__, schema
+from pipeline import __version__, schema, storage
+from pipeline.config import StorageConfig
 from pipeline.errors import StoreError
 
 _EMPTY = np.uint64(2**64 - 1)
-_CNAME: Literal["lz4"] = "lz4"
-_CLEVEL = 5
 WRITERS = 2
-
-
-def _blosc(dtype: np.dtype) -> tuple[BloscCodec, numcodecs.Blosc]:
-    """The same Blosc configuration as zarr metadata and as the encoder that writes the bytes."""
-    # Byte shuffling only pays for multi-byte types; on uint8 images bitshuffle costs 2.5x speed.
-    shuffle: Literal["noshuffle", "shuffle"] = "noshuffle" if dtype.itemsize == 1 else "shuffle"
-    meta = BloscCodec(cname=_CNAME, clevel=_CLEVEL, shuffle=shuffle, typesize=dtype.itemsize)
-    code = numcodecs.Blosc.NOSHUFFLE if shuffle == "noshuffle" else numcodecs.Blosc.SHUFFLE
-    return meta, numcodecs.Blosc(cname=_CNAME, clevel=_CLEVEL, shuffle=code, blocksize=0)
+_IOV_MAX = 1024  # os.writev takes at most this many buffers (Linux's IOV_MAX)
 
 
 def encode_shard(
-    rows: np.ndarray, chunk_rows: int, shard_rows: int, codec: numcodecs.Blosc
-) -> bytes:
-    """Encode `rows` (at most one shard) as a zarr v3 sharding_indexed shard, index at the end."""
+    rows: np.ndarray, chunk_rows: int, shard_rows: int, encode: Callable[[np.ndarray], bytes]
+) -> list[bytes]:
+    """Encode `rows` (at most one shard) as a zarr v3 sharding_indexed shard, index at the end:
+    the file's parts in order (chunks, index, crc32c), for `os.writev` (no joined copy)."""
     n_chunks = shard_rows // chunk_rows
     index = np.full((n_chunks, 2), _EMPTY, dtype="<u8")
     parts: list[bytes] = []
@@ -60,14 +50,30 @@ def encode_shard(
         if len(chunk) < chunk_rows:  # the array's last chunk is stored at full size, padded
             pad = np.zeros((chunk_rows - len(chunk), *rows.shape[1:]), dtype=rows.dtype)
             chunk = np.concatenate([chunk, pad])
-        data = codec.encode(np.ascontiguousarray(chunk))
+        data = encode(np.ascontiguousarray(chunk))
         parts.append(data)
         index[i] = (offset, len(data))
         offset += len(data)
     index_bytes = index.tobytes()
     parts.append(index_bytes)
     parts.append(struct.pack("<I", google_crc32c.value(index_bytes)))
-    return b"".join(parts)
+    return parts
+
+
+def write_parts(path: Path, parts: list[bytes]) -> None:
+    """Write `parts` as one new file with os.writev, resuming after short writes."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
+    try:
+        views = [memoryview(p) for p in parts if len(p)]
+        while views:
+            done = os.writev(fd, views[:_IOV_MAX])
+            while views and done >= len(views[0]):
+                done -= len(views[0])
+                views.pop(0)
+            if done:
+                views[0] = views[0][done:]
+    finally:
+        os.close(fd)
 
 
 @dataclass(frozen=True)
@@ -77,12 +83,12 @@ class _Shard:
     key: Path
     rows: np.ndarray
     layout: schema.Layout
-    codec: numcodecs.Blosc
+    encode: Callable[[np.ndarray], bytes]
 
     def write(self) -> None:
-        data = encode_shard(self.rows, self.layout.chunk_rows, self.layout.shard_rows, self.codec)
+        parts = encode_shard(self.rows, self.layout.chunk_rows, self.layout.shard_rows, self.encode)
         self.key.parent.mkdir(parents=True, exist_ok=True)
-        self.key.write_bytes(data)
+        write_parts(self.key, parts)
 
 
 class _ArrayWriter:
@@ -96,19 +102,21 @@ class _ArrayWriter:
         dtype: np.dtype,
         sink: queue.Queue[_Shard | None],
         group: zarr.Group,
+        codec: storage.ArrayCodec,
     ) -> None:
         self.name = name
         self.row_shape = row_shape
         self.dtype = np.dtype(dtype).newbyteorder("<")
-        self.layout = schema.layout_for(row_shape, self.dtype)
-        meta_codec, self.codec = _blosc(self.dtype)
+        self.codec = codec
+        self.layout = storage.layout(codec, row_shape, self.dtype)
         self.array = group.create_array(
             name,
             shape=(0, *row_shape),
             dtype=self.dtype,
             chunks=(self.layout.chunk_rows, *row_shape),
             shards=(self.layout.shard_rows, *row_shape),
-            compressors=meta_codec,
+            serializer=codec.serializer,
+            compressors=codec.compressors,
             fill_value=0,
         )
         self.dir = root / name / "c"
@@ -146,7 +154,7 @@ class _ArrayWriter:
         if self.filled == 0:
             return
         key = self.dir / str(self.shards_written) / "/".join("0" * len(self.row_shape))
-        self.sink.put(_Shard(key, self.buffer[: self.filled], self.layout, self.codec))
+        self.sink.put(_Shard(key, self.buffer[: self.filled], self.layout, self.codec.encode))
         # The full buffer now belongs to the writing thread; fill a fresh one meanwhile.
         self.buffer = np.empty_like(self.buffer)
         self.shards_written += 1
@@ -160,7 +168,15 @@ class _ArrayWriter:
 class StoreWriter:
     """Write one store of a kind; use as a context manager and call `commit` at the end."""
 
-    def __init__(self, path: str | Path, kind: str, *, force: bool = False) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        kind: str,
+        *,
+        force: bool = False,
+        storage: StorageConfig | None = None,
+    ) -> None:
+        self.storage = storage or StorageConfig()  # how camera frames are coded (pipeline.storage)
         if kind not in schema.KINDS:
             raise ValueError(f"unknown store kind {kind!r}")
         self.path = Path(path)
@@ -208,9 +224,9 @@ class StoreWriter:
     def add_array(self, name: str, row_shape: Sequence[int], dtype: Any) -> None:
         """Declare a per-frame array `data/<name>` with rows of `row_shape`."""
         key = f"{schema.DATA}/{name}"
-        self.arrays[key] = _ArrayWriter(
-            self.tmp, key, tuple(row_shape), np.dtype(dtype), self._queue, self.group
-        )
+        shape, dt = tuple(row_shape), np.dtype(dtype)
+        codec = storage.codec_for(self.kind, key, shape, dt, self.storage)
+        self.arrays[key] = _ArrayWriter(self.tmp, key, shape, dt, self._queue, self.group, codec)
 
     def append(self, name: str, rows: np.ndarray) -> None:
         """Add rows to `data/<name>` (converted to its dtype)."""
@@ -289,6 +305,7 @@ class StoreWriter:
             schema.ATTR_SCHEMA: self.kind,
             schema.ATTR_VERSION: schema.SCHEMA_VERSION,
             schema.ATTR_PRODUCER: {"name": "s2-pipeline", "version": __version__},
+            schema.ATTR_STORAGE: {k: a.codec.record(a.layout) for k, a in self.arrays.items()},
             **attrs,
         }
         json.dumps(full)  # attributes are JSON; fail here rather than half-way through zarr

@@ -270,7 +270,7 @@ def import_source(
         plan = _plan(src, f, cfg.cameras, cfg.lowdim, cfg.filter_key)
         data = f["data"]
         report = Hdf5ImportReport(cameras=plan.cameras, lowdim=plan.lowdim)
-        with StoreWriter(out, "imported", force=force) as writer:
+        with StoreWriter(out, "imported", force=force, storage=cfg.storage) as writer:
             for key in plan.cameras:
                 writer.add_array(key, plan.shapes[key][0], np.uint8)
             for key in plan.lowdim:

@@ -840,7 +840,7 @@ def _write(
     vectors = _vectors(cfg)
     episodes = []
     topics: dict[str, str] = {}
-    with StoreWriter(out, "imported", force=force) as writer:
+    with StoreWriter(out, "imported", force=force, storage=cfg.storage) as writer:
         sink = _Sink(writer, cfg)
         for bag in bags:
             with _open(bag, stager) as reader:
