@@ -49,11 +49,22 @@ class Hdf5ImportReport:
 
 
 @dataclass(frozen=True)
+class _Read:
+    """How the copy reads one dataset, found out once by the plan (each h5py lookup or property
+    costs tens of microseconds, so a demo's ~30 of them are not repeated in the copy)."""
+
+    key: str  # obs key, or "action"
+    direct: bool  # stored as the store's dtype and uncompressed: read straight into the shard
+    block: int  # rows per read otherwise (whole HDF5 chunks)
+
+
+@dataclass(frozen=True)
 class _Plan:
     """What will be imported: validated before anything is written."""
 
     demos: list[str]
     lengths: list[int]
+    reads: list[list[_Read]]  # per demo, cameras then low-dim
     cameras: list[str]
     lowdim: list[str]
     shapes: dict[str, tuple[tuple[int, ...], np.dtype]]  # obs key -> (row shape, dtype)
@@ -177,43 +188,49 @@ def _plan(
                 "expected (T,H,W,3) uint8"
             )
     action_shape: tuple[int, ...] | None = None
-    lengths, instructions = [], []
+    lengths, instructions, reads = [], [], []
+    wanted = {k: np.dtype(np.uint8) for k in cams} | {k: np.dtype(np.float32) for k in low}
     for name in demos:
         demo = data[name]
         where = f"{src}: {name}"
-        if "obs" not in demo:
+        obs = demo.get("obs")
+        if not isinstance(obs, h5py.Group):
             raise SourceError(f"{where} has no obs group; {STATES_TO_OBS}")
-        if "actions" not in demo:
+        actions = demo.get("actions")
+        if not isinstance(actions, h5py.Dataset):
             raise SourceError(f"{where} has no 'actions' dataset (keys: {', '.join(demo.keys())})")
-        actions = demo["actions"]
-        n = actions.shape[0]
+        values = np.asarray(actions[()], dtype=np.float64)
+        n = values.shape[0] if values.ndim else 0
         if n == 0:
             raise SourceError(f"{where} has zero steps; remove it or filter it out with a mask key")
         if action_shape is None:
-            action_shape = tuple(actions.shape[1:])
-        elif tuple(actions.shape[1:]) != action_shape:
+            action_shape = tuple(values.shape[1:])
+        elif tuple(values.shape[1:]) != action_shape:
             raise SourceError(
-                f"{where}: actions are {actions.shape[1:]} wide, earlier demos {action_shape}"
+                f"{where}: actions are {values.shape[1:]} wide, earlier demos {action_shape}"
             )
-        for key in cams + low:
-            if key not in demo["obs"]:
-                have = ", ".join(sorted(demo["obs"].keys()))
+        demo_reads = []
+        for key, dtype in wanted.items():
+            ds = obs.get(key)
+            if not isinstance(ds, h5py.Dataset):
+                have = ", ".join(sorted(obs.keys()))
                 raise SourceError(f"{where}: obs/{key} is missing; keys that exist: {have}")
-            ds = demo["obs"][key]
-            if ds.shape[0] != n:
-                raise SourceError(f"{where}: obs/{key} has {ds.shape[0]} steps but actions has {n}")
-            if tuple(ds.shape[1:]) != shapes[key][0]:
+            shape, ds_dtype = ds.shape, ds.dtype
+            if shape[0] != n:
+                raise SourceError(f"{where}: obs/{key} has {shape[0]} steps but actions has {n}")
+            if tuple(shape[1:]) != shapes[key][0]:
                 raise SourceError(
-                    f"{where}: obs/{key} rows are {ds.shape[1:]}, in {demos[0]} {shapes[key][0]}"
+                    f"{where}: obs/{key} rows are {shape[1:]}, in {demos[0]} {shapes[key][0]}"
                 )
-            if key in cams and ds.dtype != np.uint8:
-                raise SourceError(f"{where}: camera {key} is {ds.dtype}; expected uint8")
-        values = np.asarray(actions[()], dtype=np.float64)
+            if key in cams and ds_dtype != np.uint8:
+                raise SourceError(f"{where}: camera {key} is {ds_dtype}; expected uint8")
+            demo_reads.append(_read_plan(key, ds, dtype))
         bad = ~np.isfinite(values)
         if bad.any():
             step = int(np.argwhere(bad)[0][0])
             raise SourceError(f"{where}: actions contain NaN or inf (first at step {step})")
         lengths.append(n)
+        reads.append(demo_reads)
         instructions.append(_instruction(src, demo))
     position = {d: i for i, d in enumerate(demos)}
     filters = {
@@ -225,24 +242,41 @@ def _plan(
         else None
     )
     assert action_shape is not None
-    return _Plan(demos, lengths, cams, low, shapes, action_shape, instructions, filters, env_args)
+    return _Plan(
+        demos,
+        lengths,
+        reads,
+        cams,
+        low,
+        shapes,
+        action_shape,
+        instructions,
+        filters,
+        env_args,
+    )
 
 
-def _copy(writer: StoreWriter, name: str, ds: h5py.Dataset, dtype: np.dtype) -> None:
-    """Stream one dataset into the store: HDF5 reads (and casts) straight into shard buffers."""
+def _read_plan(key: str, ds: h5py.Dataset, dtype: np.dtype) -> _Read:
     if ds.dtype == dtype and ds.compression is None:
-
-        def read_into(dest: np.ndarray, start: int, stop: int) -> None:
-            ds.read_direct(dest, np.s_[start:stop])
-
-        writer.fill(name, ds.shape[0], read_into)
-        return
+        return _Read(key, True, 0)
     row_bytes = max(1, int(np.prod(ds.shape[1:])) * ds.dtype.itemsize)
     block = max(1, BLOCK_BYTES // row_bytes)
     if ds.chunks:  # whole HDF5 chunks per read: each compressed chunk is decoded once
         block = max(ds.chunks[0], block // ds.chunks[0] * ds.chunks[0])
-    for start in range(0, ds.shape[0], block):
-        writer.append(name, np.asarray(ds[start : start + block], dtype=dtype))
+    return _Read(key, False, block)
+
+
+def _copy(writer: StoreWriter, read: _Read, ds: h5py.Dataset, n: int, dtype: np.dtype) -> None:
+    """Stream one dataset into the store: HDF5 reads (and casts) straight into shard buffers."""
+    if read.direct:
+
+        def read_into(dest: np.ndarray, start: int, stop: int) -> None:
+            ds.read_direct(dest, np.s_[start:stop])
+
+        writer.fill(read.key, n, read_into)
+        return
+    for start in range(0, n, read.block):
+        writer.append(read.key, np.asarray(ds[start : start + read.block], dtype=dtype))
 
 
 def import_source(
@@ -282,14 +316,16 @@ def import_source(
                 desc=f"import {src.name}",
                 disable=not progress,
             )
-            for name, n in zip(plan.demos, plan.lengths, strict=True):
-                demo = data[name]
+            cameras = set(plan.cameras)
+            for name, n, reads in zip(plan.demos, plan.lengths, plan.reads, strict=True):
                 try:
-                    for key in plan.cameras:
-                        _copy(writer, key, demo["obs"][key], np.dtype(np.uint8))
-                    for key in plan.lowdim:
-                        _copy(writer, key, demo["obs"][key], np.dtype(np.float32))
-                    _copy(writer, "action", demo["actions"], np.dtype(np.float32))
+                    demo = data[name]
+                    obs = demo["obs"]
+                    for read in reads:
+                        dtype = np.dtype(np.uint8 if read.key in cameras else np.float32)
+                        _copy(writer, read, obs[read.key], n, dtype)
+                    # Checked by the plan (read whole there too): small, so never streamed.
+                    writer.append("action", np.asarray(demo["actions"][()], dtype=np.float32))
                 except OSError as exc:
                     raise SourceError(
                         f"{src}: {name} cannot be read, truncated or damaged? ({exc})"
