@@ -5,7 +5,8 @@ TwistStamped commands) with rosbags' mcap writer, then times, in one process and
 cache: (a) AnyReader reading and deserializing every message of the three topics, (b)
 `import_bags` at 10 and at 30 fps. Peak RSS is measured in fresh processes importing a short and
 a long bag. Ratios are printed last. Goals: import / read <= 1.5; RSS independent of length.
-The import also writes the store (one blosc-lz4 chunk per frame, in the store's writer thread)
+Frames are camera-like (pipeline.samples.camera: textured, sigma-2 sensor noise). The import
+also writes the store (the default storage: lossless JPEG-XL, one chunk per 640x480 frame)
 and hashes every byte of the bag (sha256, in a child process), so on two cores its floor is
 about (read + encode + hash) / 2. 'cold' is a first import; 'warm' a re-import of the same bag
 (other params), whose file digests come from the digest cache.
@@ -33,7 +34,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from pipeline import schema
 from pipeline.config import BagSourceConfig
-from pipeline.samples.scene import scoop_episode
+from pipeline.samples.camera import camera_frames
 from pipeline.sources.rosbag import import_bags
 from pipeline.store import StoreWriter
 
@@ -43,19 +44,6 @@ TOPICS = {
     "/franka/joint_states": ("sensor_msgs/msg/JointState", 100.0),
     "/servo/ee_velocity_cmd": ("geometry_msgs/msg/TwistStamped", 50.0),
 }
-
-
-def camera_frames(n: int) -> list[np.ndarray]:
-    """Camera-like 640x480 frames: the scooping scene drawn at 480 px, padded, with sensor noise
-    (white noise would be an unrealistically incompressible worst case for the store)."""
-    rng = np.random.default_rng(0)
-    out = []
-    for step in scoop_episode("rice", n, seed=0, size=480):
-        img = np.zeros((480, 640, 3), np.uint8)
-        img[:, 80:560] = step.images["robot0_eye_in_hand"]
-        noise = rng.normal(0, 2, img.shape)
-        out.append(np.clip(img + noise, 0, 255).astype(np.uint8))
-    return out
 
 
 def write_bag(path: Path, seconds: float) -> None:

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from pipeline import __version__
+from pipeline.cli_storage import add_storage_options, storage_options
 from pipeline.errors import S2Error
 
 ATTR_WIDTH = 160  # inspect's text output cuts long attribute values to this many characters
@@ -48,6 +49,7 @@ def _register_core(groups: Groups) -> None:
         help="obs key of a low-dim observation (repeatable; default: every other obs key)",
     )
     p.add_argument("--filter-key", metavar="K", help="import only the demos of mask/K")
+    add_storage_options(p)
     p.add_argument("--force", action="store_true", help="replace OUT if it exists")
     p.set_defaults(func=_cmd_import_hdf5)
 
@@ -89,6 +91,7 @@ def _cmd_import_hdf5(args: argparse.Namespace) -> int:
         cameras=args.camera,
         lowdim=args.lowdim,
         filter_key=args.filter_key,
+        storage=storage_options(args),
         force=args.force,
         progress=True,
     )

@@ -11,7 +11,8 @@ import json
 from pathlib import Path
 from typing import Any
 
-from pipeline.config import BagSourceConfig
+from pipeline.cli_storage import add_storage_options, storage_options
+from pipeline.config import BagSourceConfig, StorageConfig, parse_section
 from pipeline.errors import SourceError
 
 Groups = dict[str, Any]
@@ -95,6 +96,7 @@ def register(groups: Groups) -> None:
     p.add_argument(
         "--on-bad-stamp", choices=["log", "fail"], default="log", help="an invalid header stamp"
     )
+    add_storage_options(p)
     p.add_argument("--force", action="store_true", help="replace OUT if it exists")
     p.set_defaults(func=_cmd_import)
 
@@ -158,6 +160,7 @@ def config_from_args(args: argparse.Namespace) -> BagSourceConfig:
         tolerance=args.tolerance,
         on_gap=args.on_gap,
         on_bad_stamp=args.on_bad_stamp,
+        storage=parse_section(StorageConfig, storage_options(args), "s2 import bags"),
     )
 
 

@@ -75,7 +75,10 @@ def _frames(name: ImageCodec, storage: StorageConfig) -> ArrayCodec:
     from s2_zarr_codecs import H264, JpegXL
 
     codec: JpegXL | H264 = H264(crf=storage.crf) if name == "h264" else JpegXL()
-    chunk_rows = storage.chunk_frames or (schema.WINDOW_FRAMES if name == "h264" else None)
+    # h264 codes a chunk as one group of pictures, predicted frame to frame: a window's worth.
+    # JPEG-XL has no prediction between frames: a multi-frame chunk encodes ~5x slower, decodes
+    # no faster and is only ~6% smaller (benchmarks/storage.py), so one frame a chunk.
+    chunk_rows = storage.chunk_frames or (schema.WINDOW_FRAMES if name == "h264" else 1)
     return ArrayCodec(name, codec, (), codec.encode_frames, chunk_rows)
 
 

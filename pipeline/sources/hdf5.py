@@ -360,10 +360,12 @@ def import_hdf5(
     cameras: list[str] | None = None,
     lowdim: list[str] | None = None,
     filter_key: str | None = None,
+    storage: dict[str, Any] | None = None,
     force: bool = False,
     progress: bool = False,
 ) -> Hdf5ImportReport:
-    """`import_source` with the config given as keywords (validated as params.yaml's are)."""
+    """`import_source` with the config given as keywords (validated as params.yaml's are);
+    `storage` is the source's `storage` section (None: its defaults)."""
     cfg = parse_section(
         Hdf5SourceConfig,
         {
@@ -372,6 +374,7 @@ def import_hdf5(
             "cameras": cameras,
             "lowdim": lowdim,
             "filter_key": filter_key,
+            "storage": storage,
         },
         "hdf5 import",
     )
