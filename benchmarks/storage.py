@@ -187,6 +187,26 @@ def import_section(label: str, src: Path, work: Path, repeat: int) -> dict[str, 
     return out
 
 
+def stills_section(label: str, frames: np.ndarray) -> None:
+    """Lossy still-image codecs on the same frames, for comparison with h264: size and PSNR."""
+    import imagecodecs
+
+    codecs: dict[str, Callable[[np.ndarray], bytes | bytearray]] = {
+        "jpegxl distance 1.0": lambda f: imagecodecs.jpegxl_encode(f, distance=1.0, effort=3),
+        "jpegxl distance 0.5": lambda f: imagecodecs.jpegxl_encode(f, distance=0.5, effort=3),
+        "avif quality 90": lambda f: imagecodecs.avif_encode(f, level=90, speed=8),
+    }
+    decode = {"jpegxl": imagecodecs.jpegxl_decode, "avif": imagecodecs.avif_decode}
+    for name, encode in codecs.items():
+        blobs = [encode(f) for f in frames]
+        back = np.stack([decode[name.split()[0]](b) for b in blobs])
+        size = sum(len(b) for b in blobs) / frames.nbytes
+        print(
+            f"[stills {label}] {name}: size/raw {size:.3f} ({1 / size:.1f}x smaller), "
+            f"PSNR {psnr(back, frames):.1f} dB"
+        )
+
+
 # -- 2. chunking ----------------------------------------------------------------------------------
 
 
