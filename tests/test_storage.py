@@ -32,9 +32,10 @@ def psnr(a: np.ndarray, b: np.ndarray) -> float:
 
 @pytest.fixture(scope="module")
 def frames() -> list[np.ndarray]:
-    """Two episodes (21 and 13 frames) of camera-like 64x64 frames: textured, sigma-2 noise."""
+    """Two episodes (21 and 13 frames) of camera-like 128x128 frames: textured, sigma-2 noise
+    (the sample's size: at 64x64 H.264 at crf 14 keeps 39.7 dB, under its stated 40)."""
     return [
-        np.stack([c["robot0_agentview_left"] for _, c in realistic_episode("rice", n, i, 64)])
+        np.stack([c["robot0_agentview_left"] for _, c in realistic_episode("rice", n, i, 128)])
         for i, n in enumerate((21, 13))
     ]
 

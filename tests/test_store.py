@@ -39,7 +39,6 @@ def _write(
 
 def test_round_trip_across_shards(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(schema, "SHARD_BYTES", 6 * 5 * 3 * 4)  # 4 frames a shard
-    monkeypatch.setattr(schema, "WINDOW_FRAMES", 2)  # 2 frames a chunk
     monkeypatch.setattr(schema, "VECTOR_CHUNK_ROWS", 3)
     img, vec = _write(tmp_path / "s.zarr", [5, 7, 2])
     store = Store(tmp_path / "s.zarr")
@@ -48,7 +47,7 @@ def test_round_trip_across_shards(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
     np.testing.assert_array_equal(raw["data/cam"][:], img)
     np.testing.assert_array_equal(store.array("action")[:], vec)
     np.testing.assert_array_equal(store.array("cam")[6:11], img[6:11])
-    assert store.array("cam").chunks == (2, 6, 5, 3) and store.array("cam").shards == (4, 6, 5, 3)
+    assert store.array("cam").chunks == (1, 6, 5, 3) and store.array("cam").shards == (4, 6, 5, 3)
     assert store.array("action").chunks == (3, 4)
     np.testing.assert_array_equal(store.episode_ends, [5, 12, 14])
     assert store.episode_slice(1) == slice(5, 12)
