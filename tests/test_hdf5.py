@@ -62,7 +62,7 @@ def test_sample_imports_exactly(sample_h5: Path, tmp_path: Path) -> None:
     assert len(store.attrs["source"]["sha256"]) == 64
     assert store.attrs["schema"] == "imported" and store.attrs["schema_version"] == 1
     img = store.array("robot0_eye_in_hand_image")
-    assert img.chunks == (16, 128, 128, 3) and img.shards is not None
+    assert img.chunks == (1, 128, 128, 3) and img.shards is not None  # JPEG-XL: a frame a chunk
 
 
 def test_source_sha256_is_the_files_and_cached(
@@ -292,7 +292,7 @@ def test_cli_import_inspect_and_errors(sample_h5: Path, tmp_path: Path, run_cli)
     rc, text, _ = run_cli("inspect", out, "--json")
     info = json.loads(text)
     assert info["arrays"]["data/action"]["shape"] == [36, 12]
-    assert info["arrays"]["data/robot0_eye_in_hand_image"]["chunks"] == [16, 128, 128, 3]
+    assert info["arrays"]["data/robot0_eye_in_hand_image"]["chunks"] == [1, 128, 128, 3]
     assert info["filter_keys"] == {"train": 2, "valid": 1}
     rc, _, err = run_cli("import", "hdf5", sample_h5, out)
     assert (
