@@ -53,11 +53,11 @@ def test_kinds_select_their_section() -> None:
         ),
         (
             {"sources": {"../up": {"kind": "hdf5", "path": "x"}}},
-            "sources name '../up' is not allowed",
+            "source name '../up' is not allowed",
         ),
         (
             {"sources": {"Rice": {"kind": "hdf5", "path": "x"}}},
-            "sources name 'Rice' is not allowed",
+            "source name 'Rice' is not allowed",
         ),
         (
             {"variants": {"v": {"source": "nope", "prompt": "rice."}}},
