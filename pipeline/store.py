@@ -248,15 +248,19 @@ class StoreWriter:
             raise StoreError(f"{self.path}: episode {len(self.episode_ends)} has no frames")
         self.episode_ends.append(total)
 
-    def write_episode(self, arrays: dict[str, np.ndarray]) -> None:
-        """Append one whole episode: every `data/<name>` array at once, declared on first use
-        with the episode's row shape and dtype."""
+    def write_rows(self, arrays: dict[str, np.ndarray]) -> None:
+        """Append rows to several `data/<name>` arrays at once; an array is declared on first
+        use with the rows' shape and dtype (only before the first episode ends)."""
         for name, rows in arrays.items():
             if f"{schema.DATA}/{name}" not in self.arrays:
                 if self.episode_ends:
                     raise StoreError(f"{self.path}: array {name} appears after the first episode")
                 self.add_array(name, rows.shape[1:], rows.dtype)
             self.append(name, rows)
+
+    def write_episode(self, arrays: dict[str, np.ndarray]) -> None:
+        """Append one whole episode: every `data/<name>` array at once, then close it."""
+        self.write_rows(arrays)
         self.end_episode()
 
     def copy_episode_meta(self, store: Store) -> None:

@@ -67,6 +67,7 @@ def run_model_stage(
     executor: Executor,
     attrs: dict[str, Any],
     finish: Callable[[Result], Result] | None = None,
+    observe: Callable[[Result], None] | None = None,
     force: bool,
     progress: bool,
 ) -> StageReport:
@@ -76,7 +77,16 @@ def run_model_stage(
         log.warning("%s: %s", stage, SMOKE_WARNING)
     items = plan_items(imported, frames_per_task)
     with StoreWriter(out, kind, force=force) as writer:
-        run_tasks(executor, task, items, writer, finish=finish, desc=stage, progress=progress)
+        run_tasks(
+            executor,
+            task,
+            items,
+            writer,
+            finish=finish,
+            observe=observe,
+            desc=stage,
+            progress=progress,
+        )
         writer.copy_episode_meta(imported)
         writer.commit(attrs)
     return StageReport(stage, out, imported.n_episodes, imported.n_frames, smoke=smoke)

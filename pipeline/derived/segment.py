@@ -57,10 +57,9 @@ def build_masks(
     empty = dict.fromkeys(cameras, 0)  # frames without a detection, per camera
     attrs["frames_without_detection"] = empty
 
-    def count(episode: Result) -> Result:  # runs in the driver, before the commit
+    def count(rows: Result) -> None:  # runs in the driver, before the commit
         for cam in cameras:
-            empty[cam] += int((episode[schema.detection_keys(cam)["count"]] == 0).sum())
-        return episode
+            empty[cam] += int((rows[schema.detection_keys(cam)["count"]] == 0).sum())
 
     with executor_for(cfg.ray, executor) as ex:
         report = run_model_stage(
@@ -72,7 +71,7 @@ def build_masks(
             frames_per_task=cfg.ray.frames_per_task,
             executor=ex,
             attrs=attrs,
-            finish=count,
+            observe=count,
             force=force,
             progress=progress,
         )

@@ -82,24 +82,35 @@ def run_tasks(
     writer: StoreWriter,
     *,
     finish: Callable[[Result], Result] | None = None,
+    observe: Callable[[Result], None] | None = None,
     desc: str,
     progress: bool,
 ) -> None:
-    """Write each episode's results, concatenated over its items, as it completes.
+    """Write each item's results as they come, closing each episode after its last item.
 
-    `finish` turns an episode's concatenated results into what is stored (per-episode depth
-    normalisation needs the whole episode).
+    `finish`, when given, needs a whole episode (per-episode depth normalisation): the episode's
+    results are then gathered, passed through it and written together. Without it, memory
+    follows one work item whatever the episode's length. `observe` sees every item's results
+    (e.g. to count frames without detection).
     """
     bar = tqdm(total=sum(i.frames for i in items), desc=desc, unit="frame", disable=not progress)
     parts: list[Result] = []
     try:
         for k, (item, result) in enumerate(zip(items, executor.map(task, items), strict=True)):
-            parts.append(result)
+            last = k + 1 == len(items) or items[k + 1].episode != item.episode
+            if observe is not None:
+                observe(result)
+            if finish is None:
+                writer.write_rows(result)
+            else:
+                parts.append(result)
+            if last:
+                if finish is not None:
+                    episode = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+                    writer.write_rows(finish(episode))
+                    parts = []
+                writer.end_episode()
             bar.update(item.frames)
-            if k + 1 == len(items) or items[k + 1].episode != item.episode:
-                episode = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
-                writer.write_episode(finish(episode) if finish else episode)
-                parts = []
     finally:
         bar.close()
 
