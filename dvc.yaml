@@ -96,3 +96,90 @@ stages:
         - variants.${key}
       outs:
         - data/datasets/${key}.zarr
+
+  # An experiment trains on its variant's dataset. `[rgb]` experiments read the camera of the
+  # imported store that dataset was built from (checked to be it); DVC cannot name that store
+  # per experiment (no lookup of variants.<variant>.source), so the dataset stands for it.
+  # Only the training keys are listed: editing eval_on or inference_steps never retrains.
+  train:
+    foreach: ${experiments}
+    do:
+      cmd: >-
+        python stages/train.py ${key} --dataset data/datasets/${item.variant}.zarr
+        --metrics metrics/${key}/train.json --plot metrics/${key}/train_loss.csv
+        --out models/${key}
+      deps:
+        - data/datasets/${item.variant}.zarr
+        - stages/train.py
+        - pipeline/run_stage.py
+        - trainer/stages.py
+        - trainer/data.py
+        - trainer/model.py
+        - trainer/train.py
+        - trainer/checkpoint.py
+        - pipeline/stats.py
+        - pipeline/store.py
+        - pipeline/schema.py
+        - pipeline/config.py
+      params:
+        - experiments.${key}.variant
+        - experiments.${key}.obs
+        - experiments.${key}.camera
+        - experiments.${key}.lowdim
+        - experiments.${key}.horizon
+        - experiments.${key}.n_obs_steps
+        - experiments.${key}.n_action_steps
+        - experiments.${key}.val_ratio
+        - experiments.${key}.seed
+        - experiments.${key}.steps
+        - experiments.${key}.batch_size
+        - experiments.${key}.lr
+        - experiments.${key}.warmup_steps
+        - experiments.${key}.down_dims
+        - experiments.${key}.kernel_size
+        - experiments.${key}.n_groups
+        - experiments.${key}.step_embed_dim
+        - experiments.${key}.image_size
+        - experiments.${key}.crop
+      outs:
+        - models/${key}
+      metrics:
+        - metrics/${key}/train.json:
+            cache: false
+      plots:
+        - metrics/${key}/train_loss.csv:
+            cache: false
+            x: step
+            y: loss
+
+  # Held-out episodes of the training variant and every episode of each eval_on variant, from
+  # the datasets folder (DVC cannot list a list's entries as deps: any dataset's change re-runs
+  # evaluation, which is cheap; training is not re-run).
+  evaluate:
+    foreach: ${experiments}
+    do:
+      cmd: >-
+        python stages/evaluate.py ${key} --model models/${key} --datasets data/datasets
+        --plots metrics/${key}/eval_by_step --out metrics/${key}/eval.json
+      deps:
+        - models/${key}
+        - data/datasets
+        - stages/evaluate.py
+        - pipeline/run_stage.py
+        - trainer
+        - pipeline/features.py
+        - pipeline/store.py
+        - pipeline/schema.py
+        - pipeline/config.py
+      params:
+        - experiments.${key}.eval_on
+        - experiments.${key}.inference_steps
+        - experiments.${key}.eval_windows
+      metrics:
+        - metrics/${key}/eval.json:
+            cache: false
+      plots:
+        - metrics/${key}/eval_by_step:
+            cache: false
+            x: action_step
+            y: mse

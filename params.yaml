@@ -36,6 +36,53 @@ variants:               # a variant = a source seen through a prompt
 
 ray: {address: null, num_gpus_per_actor: 0, actors: 1}   # null: local, or RAY_ADDRESS
 
+# train@<name> -> models/<name>/, evaluate@<name> -> metrics/<name>/. DVC needs every key the
+# train stage lists present here (dvc.yaml lists each training key, so that editing eval_on
+# never retrains); the comments give the defaults where a key is left out elsewhere.
 experiments:
-  s2_rice: {variant: rice, obs: [mask, depth], eval_on: [cereal]}
-  rgb_rice: {variant: rice, obs: [rgb], eval_on: [cereal]}
+  s2_rice:                      # S²-Diffusion: mask + depth channels
+    variant: rice
+    obs: [mask, depth]
+    eval_on: [cereal]           # evaluate@ also on these variants (category transfer)
+    camera: null                # null: the dataset's first camera (the wrist camera here)
+    lowdim: null                # null: every low-dim array
+    horizon: 16
+    n_obs_steps: 2
+    n_action_steps: 8
+    val_ratio: 0.1              # used where the source has no train/valid filter keys
+    seed: 0
+    steps: 150                  # short, for the sample (the paper's recipe trains far longer)
+    batch_size: 32
+    lr: 1.0e-4
+    warmup_steps: 10            # the paper: 500
+    down_dims: [64, 128, 256]   # diffusion_policy's CNN: [256, 512, 1024]
+    kernel_size: 5
+    n_groups: 8
+    step_embed_dim: 128
+    image_size: [64, 64]        # frames resized to [H, W]; null: as stored (128x128 here)
+    crop: 0.9                   # random crops of 0.9 x the side in training, centred after
+    inference_steps: 16         # DDIM steps when sampling
+    eval_windows: 128           # windows evaluated per set (evenly spaced); null: all
+  rgb_rice:                      # the RGB diffusion-policy baseline
+    variant: rice
+    obs: [rgb]
+    eval_on: [cereal]           # evaluate@ also on these variants (category transfer)
+    camera: null                # null: the dataset's first camera (the wrist camera here)
+    lowdim: null                # null: every low-dim array
+    horizon: 16
+    n_obs_steps: 2
+    n_action_steps: 8
+    val_ratio: 0.1              # used where the source has no train/valid filter keys
+    seed: 0
+    steps: 150                  # short, for the sample (the paper's recipe trains far longer)
+    batch_size: 32
+    lr: 1.0e-4
+    warmup_steps: 10            # the paper: 500
+    down_dims: [64, 128, 256]   # diffusion_policy's CNN: [256, 512, 1024]
+    kernel_size: 5
+    n_groups: 8
+    step_embed_dim: 128
+    image_size: [64, 64]        # frames resized to [H, W]; null: as stored (128x128 here)
+    crop: 0.9                   # random crops of 0.9 x the side in training, centred after
+    inference_steps: 16         # DDIM steps when sampling
+    eval_windows: 128           # windows evaluated per set (evenly spaced); null: all

@@ -172,11 +172,87 @@ class RayConfig:
     frames_per_task: int = field(default=64, metadata={"range": (1, 100000)})
 
 
+Obs = Literal["mask", "depth", "rgb"]
+OBS_MODES = (["mask", "depth"], ["mask"], ["depth"], ["rgb"])  # S², Semantic, Spatial, RGB
+TRAIN: dict[str, Any] = {"stage": "train"}  # field metadata: the stage that reads the key
+EVALUATE: dict[str, Any] = {"stage": "evaluate"}
+
+
 @dataclass(frozen=True)
 class ExperimentConfig:
-    variant: str
-    obs: list[str] = field(default_factory=lambda: ["mask", "depth"])
-    eval_on: list[str] = field(default_factory=list)
+    """A policy trained on a variant (train@<name>) and evaluated offline (evaluate@<name>).
+
+    `obs` picks the image channels: `[mask, depth]` is S²-Diffusion, `[mask]` Semantic- and
+    `[depth]` Spatial-Diffusion (channels of the variant's assembled dataset), `[rgb]` the RGB
+    diffusion policy (the camera of the variant's imported store). The defaults are the paper's
+    recipe with diffusion_policy's CNN sizes. Each key's `stage` metadata says which stage reads
+    it; dvc.yaml lists exactly those keys, so changing `eval_on` never retrains.
+    """
+
+    variant: str = field(metadata=TRAIN)
+    obs: list[Obs] = field(default_factory=lambda: ["mask", "depth"], metadata=TRAIN)
+    eval_on: list[str] = field(default_factory=list, metadata=EVALUATE)  # other variants
+    camera: str | None = field(default=None, metadata=TRAIN)  # None: the store's first camera
+    lowdim: list[str] | None = field(default=None, metadata=TRAIN)  # None: every low-dim array
+    horizon: int = field(default=16, metadata={**TRAIN, "range": (2, 1024)})
+    n_obs_steps: int = field(default=2, metadata={**TRAIN, "range": (1, 64)})
+    n_action_steps: int = field(default=8, metadata={**TRAIN, "range": (1, 1024)})
+    val_ratio: float = field(default=0.1, metadata={**TRAIN, "range": (0.0, 0.9)})
+    seed: int = field(default=0, metadata={**TRAIN, "range": (0, 2**31 - 1)})
+    steps: int = field(default=50000, metadata={**TRAIN, "range": (1, None)})
+    batch_size: int = field(default=64, metadata={**TRAIN, "range": (1, 65536)})
+    lr: float = field(default=1e-4, metadata={**TRAIN, "range": (0.0, 1.0)})
+    warmup_steps: int = field(default=500, metadata={**TRAIN, "range": (0, None)})
+    down_dims: list[int] = field(default_factory=lambda: [256, 512, 1024], metadata=TRAIN)
+    kernel_size: int = field(default=5, metadata={**TRAIN, "range": (1, 31)})
+    n_groups: int = field(default=8, metadata={**TRAIN, "range": (1, 1024)})
+    step_embed_dim: int = field(default=128, metadata={**TRAIN, "range": (2, 4096)})
+    image_size: list[int] | None = field(default=None, metadata=TRAIN)  # [H, W]; None: stored
+    crop: float = field(default=0.9, metadata={**TRAIN, "range": (0.1, 1.0)})  # side fraction
+    inference_steps: int = field(default=16, metadata={**EVALUATE, "range": (1, 100)})
+    eval_windows: int | None = field(default=256, metadata={**EVALUATE, "range": (1, None)})
+    device: str = "auto"  # where, not what: no stage lists it (auto: CUDA when present)
+
+
+def experiment_keys(stage: str) -> list[str]:
+    """The `experiments.<name>.*` keys `stage` ("train" or "evaluate") reads, as dvc.yaml lists
+    them (DVC needs each listed key present in params.yaml)."""
+    return [f.name for f in dataclasses.fields(ExperimentConfig) if f.metadata.get("stage") == stage]
+
+
+def check_experiment(exp: ExperimentConfig, where: str) -> ExperimentConfig:
+    """What field ranges cannot say: a known channel set, shapes the U-Net can take."""
+    if exp.obs not in OBS_MODES:
+        modes = ", ".join(str(m).replace("'", "") for m in OBS_MODES)
+        raise ConfigError(f"{where}.obs is {exp.obs}; it must be one of {modes}")
+    if exp.n_obs_steps > exp.horizon or exp.n_obs_steps - 1 + exp.n_action_steps > exp.horizon:
+        raise ConfigError(
+            f"{where}: n_obs_steps - 1 + n_action_steps ({exp.n_obs_steps - 1} + "
+            f"{exp.n_action_steps}) must not exceed horizon ({exp.horizon})"
+        )
+    if not exp.down_dims or any(d < 1 or d % exp.n_groups for d in exp.down_dims):
+        raise ConfigError(
+            f"{where}.down_dims is {exp.down_dims}; it needs at least one width, each a "
+            f"multiple of n_groups ({exp.n_groups})"
+        )
+    if exp.horizon % 2 ** (len(exp.down_dims) - 1):
+        raise ConfigError(
+            f"{where}.horizon ({exp.horizon}) must be divisible by 2^(len(down_dims) - 1) = "
+            f"{2 ** (len(exp.down_dims) - 1)}: the U-Net halves it at each level but the last"
+        )
+    if exp.image_size is not None and (
+        len(exp.image_size) != 2 or min(exp.image_size) < 8 or max(exp.image_size) > 4096
+    ):
+        raise ConfigError(
+            f"{where}.image_size is {exp.image_size}; it must be [height, width], each 8 to "
+            "4096 pixels, or null for the stored size"
+        )
+    if exp.kernel_size % 2 == 0 or exp.step_embed_dim % 2:
+        raise ConfigError(
+            f"{where}: kernel_size ({exp.kernel_size}) must be odd and step_embed_dim "
+            f"({exp.step_embed_dim}) even"
+        )
+    return exp
 
 
 @dataclass(frozen=True)
@@ -242,6 +318,14 @@ def segment_stage(params: Params, variant: str, origin: str = "params.yaml") -> 
 def assemble_stage(params: Params, variant: str, origin: str = "params.yaml") -> AssembleStage:
     v = _variant(params, variant, origin)
     return AssembleStage(variant, v.prompt, v.cameras)
+
+
+def experiment(params: Params, name: str, origin: str = "params.yaml") -> ExperimentConfig:
+    """train@<name> and evaluate@<name>: the experiment's section (its variant must exist)."""
+    if name not in params.experiments:
+        known = ", ".join(params.experiments) or "none defined"
+        raise ConfigError(f"{origin}: no experiment {name!r} under experiments (known: {known})")
+    return params.experiments[name]
 
 
 def source_stage(params: Params, source: str, origin: str = "params.yaml") -> SourceConfig:
@@ -380,6 +464,7 @@ def parse_params(data: Any, origin: str = "params.yaml") -> Params:
             )
         check_prompt(variant.prompt, f"{origin}: variants.{name}.prompt")
     for name, exp in params.experiments.items():
+        check_experiment(exp, f"{origin}: experiments.{name}")
         for ref, key in [(exp.variant, "variant"), *((v, "eval_on") for v in exp.eval_on)]:
             if ref not in params.variants:
                 raise ConfigError(

@@ -26,13 +26,16 @@ from pipeline.errors import S2Error
 class Stage:
     """A stage's command line: NAME, one `--<role> PATH` per input, `--out PATH`; and the call.
 
-    `run(params, name, inputs, out)` returns a report with a `summary()` line.
+    `run(params, name, paths, out)` returns a report with a `summary()` line; `paths` maps each
+    input role, and each further output role (metrics and plots files DVC declares apart from
+    the main output), to its path.
     """
 
     name_of: str  # what NAME is: "source", "variant", "experiment"
     inputs: tuple[str, ...]  # input roles, each a --<role> option
     run: Callable[[config.Params, str, dict[str, Path], Path], Any]
     label: str = ""  # the stage group in dvc.yaml, for messages (stages defined elsewhere)
+    outputs: tuple[str, ...] = ()  # further output roles, each a --<role> option
 
 
 def _import(params: config.Params, name: str, inputs: dict[str, Path], out: Path) -> Any:
@@ -85,6 +88,8 @@ def main(stage: str | Stage, argv: Sequence[str] | None = None, doc: str | None 
     ap.add_argument("name", help=f"the {spec.name_of}'s name in params.yaml")
     for role in spec.inputs:
         ap.add_argument(f"--{role}", type=Path, required=True, help=f"input {role} store")
+    for role in spec.outputs:
+        ap.add_argument(f"--{role}", type=Path, required=True, help=f"output {role} path")
     ap.add_argument("--out", type=Path, required=True, help="output store")
     ap.add_argument("--params", type=Path, default=Path("params.yaml"))
     ap.add_argument("--debug", action="store_true", help="show tracebacks for errors")
@@ -93,9 +98,10 @@ def main(stage: str | Stage, argv: Sequence[str] | None = None, doc: str | None 
     label = f"{stage}@{args.name}"
     try:
         params = config.load_params(args.params)
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        inputs = {role: getattr(args, role) for role in spec.inputs}
-        report = spec.run(params, args.name, inputs, args.out)
+        paths = {role: getattr(args, role) for role in (*spec.inputs, *spec.outputs)}
+        for path in [args.out, *(paths[role] for role in spec.outputs)]:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        report = spec.run(params, args.name, paths, args.out)
     except (S2Error, OSError) as exc:
         if args.debug:
             traceback.print_exc()

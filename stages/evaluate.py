@@ -1,0 +1,17 @@
+"""DVC stage evaluate@<experiment>: offline action error of a policy -> metrics and plots.
+
+    python stages/evaluate.py EXPERIMENT --model models/EXPERIMENT --datasets data/datasets \
+        --plots metrics/EXPERIMENT/eval_by_step --out metrics/EXPERIMENT/eval.json
+
+Reads `experiments.<EXPERIMENT>.eval_on`, `.inference_steps` and `.eval_windows`; evaluates on
+the training variant's held-out episodes and on every episode of each `eval_on` variant.
+Errors are one line on stderr, exit status 2 (pipeline/run_stage.py).
+"""
+
+import sys
+
+from pipeline.run_stage import main
+from trainer.stages import EVALUATE_STAGE
+
+if __name__ == "__main__":
+    sys.exit(main(EVALUATE_STAGE, doc=__doc__))

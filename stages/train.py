@@ -1,0 +1,19 @@
+"""DVC stage train@<experiment>: an S²-Diffusion policy (or a baseline) -> models/<experiment>/.
+
+    python stages/train.py EXPERIMENT --dataset data/datasets/VARIANT.zarr \
+        --metrics metrics/EXPERIMENT/train.json --plot metrics/EXPERIMENT/train_loss.csv \
+        --out models/EXPERIMENT
+
+Reads the training keys of `experiments.<EXPERIMENT>`; `[rgb]` experiments read the camera of
+the imported store the dataset was built from. Writes `checkpoint.pt` into --out, the run's
+summary to --metrics and the loss log to --plot. Errors are one line on stderr, exit status 2
+(pipeline/run_stage.py).
+"""
+
+import sys
+
+from pipeline.run_stage import main
+from trainer.stages import TRAIN_STAGE
+
+if __name__ == "__main__":
+    sys.exit(main(TRAIN_STAGE, doc=__doc__))

@@ -1,0 +1,261 @@
+"""train@<experiment>: the S²-Diffusion recipe on an experiment's windows -> a checkpoint.
+
+AdamW (lr from params, 1e-4 by default; diffusion_policy's betas and weight decay), a linear
+warm-up of `warmup_steps` then cosine decay to zero at `steps`, and EMA weights (diffusers'
+`EMAModel` with the power-0.75 warm-up diffusion_policy uses), which evaluation and deployment
+use. Every step's batch, noise, diffusion steps and crops come from generators seeded by
+(seed, step) alone, so a run is deterministic on CPU and a resumed run continues exactly as
+an uninterrupted one would have. The checkpoint (`trainer.checkpoint`) is written atomically
+every `SAVE_EVERY` steps and at the end; the loss log becomes a CSV DVC plots, and a metrics
+JSON sums the run up.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from diffusers.optimization import get_cosine_schedule_with_warmup
+from diffusers.training_utils import EMAModel
+from tqdm import tqdm
+
+from pipeline.config import ExperimentConfig, check_experiment, to_dict
+from pipeline.models.loading import resolve_device
+from trainer.checkpoint import FILENAME, CheckpointError, load_checkpoint, save_checkpoint
+from trainer.data import Batch, ExperimentData, WindowSet
+from trainer.model import ModelSpec, PolicyNet, diffusion_loss, make_scheduler
+
+log = logging.getLogger(__name__)
+
+BETAS = (0.95, 0.999)  # diffusion_policy's AdamW
+WEIGHT_DECAY = 1e-6
+EMA_DECAY, EMA_POWER = 0.9999, 0.75  # diffusion_policy's: decay 1 - (1 + step)^-0.75, capped
+SAVE_EVERY = 1000
+LOG_POINTS = 50  # rows in the loss log over a run
+VAL_WINDOWS = 64  # held-out windows the validation loss is measured on
+
+
+@dataclass
+class TrainReport:
+    experiment: str
+    out: Path
+    steps: int
+    seconds: float
+    log: list[dict[str, float]] = field(default_factory=list)
+
+    def summary(self) -> str:
+        first, last = self.log[0]["loss"], self.log[-1]["loss"]
+        return f"{self.steps} steps in {self.seconds:.0f} s, loss {first:.4f} -> {last:.4f}"
+
+
+def model_spec(cfg: ExperimentConfig, record: dict[str, Any]) -> ModelSpec:
+    c, h, w = record["image_shape"]
+    return ModelSpec(
+        in_channels=c,
+        image_hw=(h, w),
+        lowdim_dim=record["lowdim_dim"],
+        action_dim=record["action_dim"],
+        horizon=cfg.horizon,
+        n_obs_steps=cfg.n_obs_steps,
+        down_dims=tuple(cfg.down_dims),
+        kernel_size=cfg.kernel_size,
+        n_groups=cfg.n_groups,
+        step_embed_dim=cfg.step_embed_dim,
+        crop=cfg.crop,
+    )
+
+
+def step_seed(seed: int, step: int) -> int:
+    """The seed of one step's randomness: a function of (seed, step) only."""
+    return int(np.random.SeedSequence([seed, step]).generate_state(1)[0])
+
+
+def make_ema(net: PolicyNet) -> EMAModel:
+    return EMAModel(
+        net.parameters(),
+        decay=EMA_DECAY,
+        use_ema_warmup=True,
+        inv_gamma=1.0,
+        power=EMA_POWER,
+        foreach=True,
+    )
+
+
+class Trainer:
+    """The network, optimiser, schedule and EMA of one experiment; `run` does the steps."""
+
+    def __init__(self, cfg: ExperimentConfig, data: ExperimentData, name: str) -> None:
+        self.cfg, self.data, self.name = cfg, data, name
+        self.record = data.record(cfg)
+        self.device = torch.device(resolve_device(cfg.device))
+        torch.manual_seed(cfg.seed)  # the initial weights
+        self.spec = model_spec(cfg, self.record)
+        self.net = PolicyNet(self.spec).to(self.device)
+        self.opt = torch.optim.AdamW(
+            self.net.parameters(), lr=cfg.lr, betas=BETAS, weight_decay=WEIGHT_DECAY, fused=True
+        )  # fused: one kernel over all parameters, 7x faster than the loop on CPU
+        self.lr = get_cosine_schedule_with_warmup(self.opt, cfg.warmup_steps, cfg.steps)
+        self.ema = make_ema(self.net)
+        self.scheduler = make_scheduler()
+        self.step = 0
+        self.log: list[dict[str, float]] = []
+
+    def state(self) -> dict[str, Any]:
+        return {
+            "experiment": self.name,
+            "config": to_dict(self.cfg),
+            "spec": self.spec.to_dict(),
+            "data": self.record,
+            "normalizer": self.data.normalizer.state(),
+            "model": self.net.state_dict(),
+            "ema": self.ema.state_dict(),
+            "optimizer": self.opt.state_dict(),
+            "lr_scheduler": self.lr.state_dict(),
+            "step": self.step,
+            "log": self.log,
+        }
+
+    def resume(self, path: Path) -> None:
+        state = load_checkpoint(path)
+        mine = {k: v for k, v in to_dict(self.cfg).items() if k != "device"}
+        theirs = {k: v for k, v in state["config"].items() if k != "device"}
+        if mine != theirs or state["data"]["split"] != self.record["split"]:
+            diff = sorted(k for k in mine if mine[k] != theirs.get(k)) or ["data split"]
+            raise CheckpointError(
+                f"{path}: trained with other settings ({', '.join(diff)}); a run resumes only "
+                "with the config and data it started with"
+            )
+        self.net.load_state_dict(state["model"])
+        self.opt.load_state_dict(state["optimizer"])
+        self.lr.load_state_dict(state["lr_scheduler"])
+        self.ema.load_state_dict(state["ema"])
+        self.ema.to(self.device)
+        self.step, self.log = int(state["step"]), list(state["log"])
+
+    def loss(self, batch: Batch, generator: torch.Generator) -> torch.Tensor:
+        d = self.device
+        return diffusion_loss(
+            self.net,
+            self.scheduler,
+            batch.images.to(d),
+            batch.lowdim.to(d),
+            batch.action.to(d),
+            generator,
+        )
+
+    def val_loss(self, held: WindowSet) -> float:
+        """The loss on fixed held-out windows with fixed noise, centre crops (eval mode)."""
+        rows = np.unique(np.linspace(0, len(held) - 1, min(len(held), VAL_WINDOWS)).astype(int))
+        self.net.eval()
+        with torch.no_grad():
+            loss = self.loss(held.batch(rows), torch.Generator().manual_seed(self.cfg.seed))
+        self.net.train()
+        return float(loss)
+
+    def run(self, out: Path, *, until: int | None = None, progress: bool = False) -> None:
+        """Train from the current step to `steps` (or `until`), saving to `out`/checkpoint.pt."""
+        cfg, train = self.cfg, self.data.train
+        stop = min(cfg.steps, until if until is not None else cfg.steps)
+        every = max(1, cfg.steps // LOG_POINTS)
+        losses: list[float] = []
+        self.net.train()
+        bar = tqdm(total=stop, initial=self.step, desc=f"train {self.name}", disable=not progress)
+        while self.step < stop:
+            seed = step_seed(cfg.seed, self.step)
+            rows = np.random.default_rng(seed).integers(0, len(train), cfg.batch_size)
+            loss = self.loss(train.batch(rows), torch.Generator().manual_seed(seed))
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            self.opt.step()
+            self.lr.step()
+            self.ema.step(self.net.parameters())
+            self.step += 1
+            losses.append(loss.item())
+            bar.update(1)
+            if self.step % every == 0 or self.step == cfg.steps:
+                row = {"step": float(self.step), "loss": float(np.mean(losses))}
+                row["lr"] = float(self.lr.get_last_lr()[0])
+                if self.data.held_out is not None:
+                    row["val_loss"] = self.val_loss(self.data.held_out)
+                self.log.append(row)
+                bar.set_postfix(loss=f"{row['loss']:.4f}")
+                losses = []
+            if self.step % SAVE_EVERY == 0 and self.step < stop:
+                save_checkpoint(self.state(), out / FILENAME)
+        bar.close()
+        save_checkpoint(self.state(), out / FILENAME)
+
+
+def write_log(rows: list[dict[str, float]], path: Path) -> None:
+    """The loss log as CSV (step, loss, val_loss, lr): `dvc plots` draws it."""
+    keys = ["step", "loss", "val_loss", "lr"]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: (int(row[k]) if k == "step" else row.get(k, "")) for k in keys})
+
+
+def train(
+    cfg: ExperimentConfig,
+    data: ExperimentData,
+    out: Path,
+    *,
+    name: str = "experiment",
+    resume: Path | None = None,
+    until: int | None = None,
+    metrics: Path | None = None,
+    plot: Path | None = None,
+    progress: bool = False,
+) -> TrainReport:
+    """Train experiment `name` on `data`; the checkpoint goes to `out`/checkpoint.pt.
+
+    `resume`: a checkpoint of the same experiment to continue from. `until`: stop after that
+    many steps (the checkpoint then resumes to `steps`). `metrics` and `plot`: where the run's
+    summary JSON and loss CSV go.
+    """
+    check_experiment(cfg, f"experiments.{name}")
+    if (
+        "depth" in cfg.obs
+        and ((data.record(cfg)["features"] or {}).get("depth") or {}).get("normalize") == "episode"
+    ):
+        log.warning(
+            "%s: depth is normalised per episode in this dataset: the policy will train and "
+            "evaluate, but S2Policy cannot run it on live frames",
+            name,
+        )
+    trainer = Trainer(cfg, data, name)
+    if resume is not None:
+        trainer.resume(resume)
+    start, t0 = trainer.step, time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    trainer.run(out, until=until, progress=progress)
+    seconds = time.perf_counter() - t0
+    report = TrainReport(name, out, trainer.step, seconds, trainer.log)
+    if plot is not None:
+        write_log(trainer.log, plot)
+    if metrics is not None:
+        last = trainer.log[-1] if trainer.log else {}
+        summary = {
+            "steps": trainer.step,
+            "loss": last.get("loss"),
+            "first_loss": trainer.log[0]["loss"] if trainer.log else None,
+            "val_loss": last.get("val_loss"),
+            "seconds": round(seconds, 2),
+            "steps_per_second": round((trainer.step - start) / seconds, 3) if seconds else None,
+            "train_episodes": len(data.split.train),
+            "held_out_episodes": len(data.split.held_out),
+            "train_windows": len(data.train),
+            "parameters": sum(p.numel() for p in trainer.net.parameters()),
+        }
+        metrics.parent.mkdir(parents=True, exist_ok=True)
+        metrics.write_text(json.dumps(summary, indent=2) + "\n")
+    return report
