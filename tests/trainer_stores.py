@@ -1,0 +1,92 @@
+"""Variant stores for the trainer's tests, built through the real library with tiny models.
+
+Laid out as a project is (data/raw, data/imported, data/features, data/datasets, weights), with
+paths relative to the root, so the tree can be copied into a DVC repository and the stores'
+recorded input paths stay valid there. Built once per test session, whichever module asks.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+from pipeline.config import (
+    AssembleStage,
+    DepthConfig,
+    DepthStage,
+    Hdf5SourceConfig,
+    ModelsConfig,
+    RayConfig,
+    SegmentConfig,
+    SegmentStage,
+)
+from pipeline.derived.assemble import build_dataset
+from pipeline.derived.depth import build_depth
+from pipeline.derived.segment import build_masks
+from pipeline.derived.tasks import LocalExecutor
+from pipeline.samples.hdf5 import write_sample_hdf5
+from pipeline.sources import import_source
+
+CAMERA = "robot0_eye_in_hand_image"
+VARIANTS = {"rice": ("scoop_rice", "rice. bowl.", 4), "cereal": ("scoop_cereal", "cereal. bowl.", 2)}
+FRAMES = 12  # per episode
+SEGMENT = SegmentConfig(box_threshold=0.0, max_detections=4, batch_size=4)  # tiny models: boxes
+DEPTH = DepthConfig(batch_size=4)
+
+
+@dataclass(frozen=True)
+class Stores:
+    root: Path
+
+    def dataset(self, variant: str) -> Path:
+        return self.root / "data" / "datasets" / f"{variant}.zarr"
+
+    def imported(self, variant: str) -> Path:
+        return self.root / "data" / "imported" / f"{VARIANTS[variant][0]}.zarr"
+
+    @property
+    def models(self) -> ModelsConfig:
+        return ModelsConfig(dir=str(self.root / "weights"))
+
+
+def build(root: Path, tiny: Path) -> Stores:
+    """sample HDF5 -> import -> depth -> masks -> dataset, for rice (4 demos) and cereal (2)."""
+    shutil.copytree(tiny, root / "weights")
+    models = ModelsConfig(dir="weights")
+    cwd = os.getcwd()
+    os.chdir(root)
+    try:
+        for variant, (source, prompt, demos) in VARIANTS.items():
+            raw = Path("data/raw") / f"{source}.hdf5"
+            write_sample_hdf5(raw, instance=variant, demos=demos, seed=7, frames=FRAMES)
+            imported = Path("data/imported") / f"{source}.zarr"
+            imported.parent.mkdir(parents=True, exist_ok=True)
+            import_source(Hdf5SourceConfig("hdf5", str(raw), cameras=[CAMERA]), imported)
+            depth = Path("data/features") / source / "depth.zarr"
+            mask = Path("data/features") / variant / "mask.zarr"
+            for p in (depth, mask, Path("data/datasets/x")):
+                p.parent.mkdir(parents=True, exist_ok=True)
+            ex = LocalExecutor()
+            build_depth(DepthStage(DEPTH, models, RayConfig()), imported, depth, executor=ex)
+            seg = SegmentStage(variant, prompt, None, SEGMENT, models, RayConfig())
+            build_masks(seg, imported, mask, executor=ex)
+            dataset = Path("data/datasets") / f"{variant}.zarr"
+            build_dataset(AssembleStage(variant, prompt, None), imported, depth, mask, dataset)
+    finally:
+        os.chdir(cwd)
+    return Stores(root)
+
+
+_BUILT: dict[str, Stores] = {}
+
+
+def session_stores(base: Path, tiny: Path) -> Stores:
+    """The session's stores under `base` (the session's temporary root), built on first use."""
+    key = str(base)
+    if key not in _BUILT:
+        root = base / "trainer-stores"
+        root.mkdir()
+        _BUILT[key] = build(root, tiny)
+    return _BUILT[key]
