@@ -141,6 +141,7 @@ stages:
         - experiments.${key}.step_embed_dim
         - experiments.${key}.image_size
         - experiments.${key}.crop
+        - experiments.${key}.pool
       outs:
         - models/${key}
       metrics:

@@ -61,6 +61,7 @@ experiments:
     step_embed_dim: 128
     image_size: [64, 64]        # frames resized to [H, W]; null: as stored (128x128 here)
     crop: 0.9                   # random crops of 0.9 x the side in training, centred after
+    pool: keypoints             # image features: spatial-softmax keypoints, or avg
     inference_steps: 16         # DDIM steps when sampling
     eval_windows: 128           # windows evaluated per set (evenly spaced); null: all
   rgb_rice:                      # the RGB diffusion-policy baseline
@@ -84,5 +85,6 @@ experiments:
     step_embed_dim: 128
     image_size: [64, 64]        # frames resized to [H, W]; null: as stored (128x128 here)
     crop: 0.9                   # random crops of 0.9 x the side in training, centred after
+    pool: keypoints             # image features: spatial-softmax keypoints, or avg
     inference_steps: 16         # DDIM steps when sampling
     eval_windows: 128           # windows evaluated per set (evenly spaced); null: all

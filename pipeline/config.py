@@ -209,6 +209,9 @@ class ExperimentConfig:
     step_embed_dim: int = field(default=128, metadata={**TRAIN, "range": (2, 4096)})
     image_size: list[int] | None = field(default=None, metadata=TRAIN)  # [H, W]; None: stored
     crop: float = field(default=0.9, metadata={**TRAIN, "range": (0.1, 1.0)})  # side fraction
+    # Image features: spatial-softmax keypoints (diffusion_policy's image encoder) or the
+    # average over positions (torchvision's resnet18 head); see trainer/model.py.
+    pool: Literal["keypoints", "avg"] = field(default="keypoints", metadata=TRAIN)
     inference_steps: int = field(default=16, metadata={**EVALUATE, "range": (1, 100)})
     eval_windows: int | None = field(default=256, metadata={**EVALUATE, "range": (1, None)})
     device: str = "auto"  # where, not what: no stage lists it (auto: CUDA when present)
@@ -217,7 +220,9 @@ class ExperimentConfig:
 def experiment_keys(stage: str) -> list[str]:
     """The `experiments.<name>.*` keys `stage` ("train" or "evaluate") reads, as dvc.yaml lists
     them (DVC needs each listed key present in params.yaml)."""
-    return [f.name for f in dataclasses.fields(ExperimentConfig) if f.metadata.get("stage") == stage]
+    return [
+        f.name for f in dataclasses.fields(ExperimentConfig) if f.metadata.get("stage") == stage
+    ]
 
 
 def check_experiment(exp: ExperimentConfig, where: str) -> ExperimentConfig:

@@ -86,7 +86,9 @@ def test_batch_holds_the_stores_rows(stores: Stores) -> None:
     ]
     np.testing.assert_array_equal(batch.images.numpy(), z[obs_idx].astype(np.float32) * 2 - 1)
     norm = data.normalizer
-    np.testing.assert_allclose(norm.action.inverse(batch.action).numpy(), action[act_idx], atol=1e-5)
+    np.testing.assert_allclose(
+        norm.action.inverse(batch.action).numpy(), action[act_idx], atol=1e-5
+    )
     np.testing.assert_allclose(norm.lowdim.inverse(batch.lowdim).numpy(), low[obs_idx], atol=1e-5)
     assert batch.action.min() >= -1 - 1e-6 and batch.action.max() <= 1 + 1e-6
     # Images read per window from the store give the same batch as images held in memory.
@@ -123,9 +125,7 @@ def test_split_is_seeded_by_episode_without_filter_keys(stores: Stores) -> None:
     a, b, c = (split_episodes(store, 0.5, s) for s in (0, 0, 1))
     assert a == b and len(a.held_out) == 2 and sorted(a.train + a.held_out) == [0, 1, 2, 3]
     assert split_episodes(store, 0.0, 0).held_out == []
-    assert {tuple(split_episodes(store, 0.5, s).held_out) for s in range(6)} != {
-        tuple(a.held_out)
-    }
+    assert {tuple(split_episodes(store, 0.5, s).held_out) for s in range(6)} != {tuple(a.held_out)}
     assert "seeded" in c.rule
 
 

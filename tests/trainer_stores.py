@@ -30,7 +30,10 @@ from pipeline.samples.hdf5 import write_sample_hdf5
 from pipeline.sources import import_source
 
 CAMERA = "robot0_eye_in_hand_image"
-VARIANTS = {"rice": ("scoop_rice", "rice. bowl.", 4), "cereal": ("scoop_cereal", "cereal. bowl.", 2)}
+VARIANTS = {
+    "rice": ("scoop_rice", "rice. bowl.", 4),
+    "cereal": ("scoop_cereal", "cereal. bowl.", 2),
+}
 FRAMES = 12  # per episode
 SEGMENT = SegmentConfig(box_threshold=0.0, max_detections=4, batch_size=4)  # tiny models: boxes
 DEPTH = DepthConfig(batch_size=4)

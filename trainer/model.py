@@ -28,7 +28,9 @@ from torch import nn
 from transformers import ResNetConfig, ResNetModel
 
 TRAIN_TIMESTEPS = 100
-FEATURES = 512  # ResNet-18's pooled width
+WIDTH = 512  # ResNet-18's last feature map
+KEYPOINTS = 32  # spatial-softmax keypoints (robomimic's default)
+FEATURES = {"keypoints": 64, "avg": WIDTH}  # per image, what the U-Net is conditioned on
 
 
 @dataclass(frozen=True)
@@ -46,6 +48,7 @@ class ModelSpec:
     n_groups: int = 8
     step_embed_dim: int = 128
     crop: float = 0.9
+    pool: str = "keypoints"
 
     @property
     def crop_hw(self) -> tuple[int, int]:
@@ -54,7 +57,7 @@ class ModelSpec:
 
     @property
     def cond_dim(self) -> int:
-        return self.n_obs_steps * (FEATURES + self.lowdim_dim)
+        return self.n_obs_steps * (FEATURES[self.pool] + self.lowdim_dim)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -110,19 +113,53 @@ def crop(
     return images[tuple(i.to(images.device) for i in (*index, rows, cols))]
 
 
-class ImageEncoder(nn.Module):
-    """(N, C, H, W) in [-1, 1] -> (N, 512): crop, ResNet-18, average pool."""
+class SpatialSoftmax(nn.Module):
+    """Keypoints of a feature map: a 1x1 convolution to K maps, a softmax over each map's
+    positions (learned temperature), and the expected (x, y) in [-1, 1] of each -> (N, 2K),
+    then a linear layer to `out` features (robomimic's VisualCore, diffusion_policy's image
+    encoder). At initialisation every map is near uniform, so the features are near zero."""
 
-    def __init__(self, in_channels: int, crop_hw: tuple[int, int]) -> None:
+    def __init__(self, width: int, keypoints: int, out: int) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(width, keypoints, 1)
+        self.temperature = nn.Parameter(torch.ones(1))
+        self.linear = nn.Linear(2 * keypoints, out)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        maps = self.conv(x)
+        n, k, h, w = maps.shape
+        att = torch.softmax(maps.flatten(2) / self.temperature, dim=-1).view(n, k, h, w)
+        ys = torch.linspace(-1.0, 1.0, h, device=x.device)
+        xs = torch.linspace(-1.0, 1.0, w, device=x.device)
+        points = torch.cat([(att.sum(2) * xs).sum(-1), (att.sum(3) * ys).sum(-1)], dim=-1)
+        return self.linear(points)
+
+
+class ImageEncoder(nn.Module):
+    """(N, C, H, W) in [-1, 1] -> (N, features): crop, ResNet-18, pool.
+
+    `keypoints` pools by spatial softmax (64 features), `avg` by the mean over positions (512,
+    torchvision's resnet18 without its classifier). Average-pooled features after a ReLU share a
+    large positive offset; with Adam, every FiLM weight reading them then moves the same way
+    each step, which drowns the conditioning: measured here, a few episodes that keypoints (or
+    low-dim alone) fit in 200 steps stay at the unconditional loss with `avg`.
+    """
+
+    def __init__(self, in_channels: int, crop_hw: tuple[int, int], pool: str = "keypoints") -> None:
         super().__init__()
         self.crop_hw = crop_hw
         self.resnet = resnet18(in_channels)
+        self.pool = (
+            SpatialSoftmax(WIDTH, KEYPOINTS, FEATURES[pool]) if pool == "keypoints" else None
+        )
 
     def forward(
         self, images: torch.Tensor, generator: torch.Generator | None = None
     ) -> torch.Tensor:
         x = crop(images, self.crop_hw, generator if self.training else None)
-        return self.resnet(pixel_values=x).pooler_output.flatten(1)
+        if self.pool is None:
+            return self.resnet(pixel_values=x).pooler_output.flatten(1)
+        return self.pool(self.resnet(pixel_values=x).last_hidden_state)
 
 
 # -- 1-D conditional U-Net ----------------------------------------------------------------------
@@ -241,7 +278,7 @@ class PolicyNet(nn.Module):
     def __init__(self, spec: ModelSpec) -> None:
         super().__init__()
         self.spec = spec
-        self.encoder = ImageEncoder(spec.in_channels, spec.crop_hw)
+        self.encoder = ImageEncoder(spec.in_channels, spec.crop_hw, spec.pool)
         self.unet = ConditionalUnet1D(spec)
 
     def condition(

@@ -69,6 +69,7 @@ def model_spec(cfg: ExperimentConfig, record: dict[str, Any]) -> ModelSpec:
         n_groups=cfg.n_groups,
         step_embed_dim=cfg.step_embed_dim,
         crop=cfg.crop,
+        pool=cfg.pool,
     )
 
 
