@@ -151,11 +151,11 @@ def test_each_mode_trains_and_evaluates(
     assert plot[0] == "action_step,mse" and len(plot) == 1 + 4  # one row per executed step
     # The policy's observation of raw frames is the training store's own rows, bit for bit.
     policy = S2Policy.load(trained[mode], models=stores.models)
-    frames = Store(stores.imported("rice")).array(CAMERA)[5:7]
+    frames = Store(stores.imported("rice")).array(CAMERA)[4:6]
     if mode == "rgb":
         np.testing.assert_array_equal(policy.observation(frames), frames)
     else:
-        z = Store(stores.dataset("rice")).array(schema.spatial_semantic_key(CAMERA))[5:7]
+        z = Store(stores.dataset("rice")).array(schema.spatial_semantic_key(CAMERA))[4:6]
         channels = {"mask_depth": [0, 1], "mask": [0], "depth": [1]}[mode]
         np.testing.assert_array_equal(policy.observation(frames), z[:, channels])
 
@@ -166,9 +166,9 @@ def test_predict_on_raw_frames_equals_the_policy_on_the_datasets_features(
     for variant, prompt in (("rice", None), ("cereal", "cereal. bowl.")):
         imported = Store(stores.imported(variant))
         dataset = Store(stores.dataset(variant))
-        frames = imported.array(CAMERA)[3:5]
+        frames = imported.array(CAMERA)[6:8]
         lowdim = {
-            k: imported.array(k)[3:5]
+            k: imported.array(k)[6:8]
             for k in ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
         }
         live = S2Policy.load(trained["mask_depth"], models=stores.models, prompt=prompt)
@@ -176,7 +176,8 @@ def test_predict_on_raw_frames_equals_the_policy_on_the_datasets_features(
         assert actions.shape == (4, 12) and actions.dtype == np.float32
         assert live.latency.features_s > 0 and live.latency.sampling_s > 0
         offline = S2Policy.load(trained["mask_depth"], features=False)
-        z = dataset.array(schema.spatial_semantic_key(CAMERA))[3:5]
+        z = dataset.array(schema.spatial_semantic_key(CAMERA))[6:8]
+        np.testing.assert_array_equal(live.observation(frames), z)  # features bit for bit
         np.testing.assert_array_equal(actions, offline.predict_observation(z, lowdim))
         # Same noise, same chunk: `reset` restarts it; the next call draws new noise.
         live.reset()
@@ -287,6 +288,6 @@ def test_train_stage_errors_are_one_line(stores: Stores, tmp_path: Path, capsys)
     assert main(TRAIN_STAGE, argv) == 2
     err = capsys.readouterr().err
     assert err == (
-        f"train@nope: error: {params}: no experiment 'nope' under experiments "
+        "train@nope: error: params.yaml: no experiment 'nope' under experiments "
         "(known: none defined)\n"
     )

@@ -12,6 +12,8 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+import torch
+
 from pipeline.config import (
     AssembleStage,
     DepthConfig,
@@ -35,8 +37,12 @@ VARIANTS = {
     "cereal": ("scoop_cereal", "cereal. bowl.", 2),
 }
 FRAMES = 12  # per episode
-SEGMENT = SegmentConfig(box_threshold=0.0, max_detections=4, batch_size=4)  # tiny models: boxes
-DEPTH = DepthConfig(batch_size=4)
+# Tiny models with a zero box threshold find boxes. Frames go through the models in pairs, on
+# one thread: a policy's two-frame window starting at an even frame is then computed exactly
+# as the dataset's frames were, which is when features match bit for bit (another thread count
+# or batch composition moves some depth values by a float16 ulp).
+SEGMENT = SegmentConfig(box_threshold=0.0, max_detections=4, batch_size=2)
+DEPTH = DepthConfig(batch_size=2)
 
 
 @dataclass(frozen=True)
@@ -58,8 +64,9 @@ def build(root: Path, tiny: Path) -> Stores:
     """sample HDF5 -> import -> depth -> masks -> dataset, for rice (4 demos) and cereal (2)."""
     shutil.copytree(tiny, root / "weights")
     models = ModelsConfig(dir="weights")
-    cwd = os.getcwd()
+    cwd, threads = os.getcwd(), torch.get_num_threads()
     os.chdir(root)
+    torch.set_num_threads(1)  # as the trainer's tests run: features then match bit for bit
     try:
         for variant, (source, prompt, demos) in VARIANTS.items():
             raw = Path("data/raw") / f"{source}.hdf5"
@@ -79,6 +86,7 @@ def build(root: Path, tiny: Path) -> Stores:
             build_dataset(AssembleStage(variant, prompt, None), imported, depth, mask, dataset)
     finally:
         os.chdir(cwd)
+        torch.set_num_threads(threads)
     return Stores(root)
 
 

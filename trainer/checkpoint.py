@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import pickle
 import uuid
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +60,10 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     path = checkpoint_path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no checkpoint here; train one first (dvc repro train@NAME)")
+    if not zipfile.is_zipfile(path):
+        raise CheckpointError(
+            f"{path}: not a readable torch checkpoint (not the zip format torch.save writes)"
+        )
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:

@@ -9,7 +9,8 @@ size the dataset was built at), `lowdim` the proprioception of the same steps (a
 the training low-dim keys, or one (To, D) array in their order). The mask and depth channels
 come from the same `SpatialSemanticEncoder` the dataset was built with, with the prompt,
 models and thresholds recorded in the checkpoint (each overridable), quantised exactly as the
-dataset stores them, so the network sees at deployment bit for bit what it saw in training.
+dataset stores them: on the same frames, thread count and batching, bit for bit what it saw in
+training (elsewhere, float rounding in the models can move a depth value by a float16 ulp).
 A checkpoint whose depth was normalised per episode is refused: that needs the whole episode,
 which a robot loop does not have.
 """
