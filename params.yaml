@@ -51,15 +51,15 @@ experiments:
     n_action_steps: 8
     val_ratio: 0.1              # used where the source has no train/valid filter keys
     seed: 0
-    steps: 150                  # short, for the sample (the paper's recipe trains far longer)
-    batch_size: 32
+    steps: 100                  # short, for the sample (the paper trains far longer)
+    batch_size: 16
     lr: 1.0e-4
     warmup_steps: 10            # the paper: 500
     down_dims: [64, 128, 256]   # diffusion_policy's CNN: [256, 512, 1024]
     kernel_size: 5
     n_groups: 8
     step_embed_dim: 128
-    image_size: [64, 64]        # frames resized to [H, W]; null: as stored (128x128 here)
+    image_size: [32, 32]        # frames resized to [H, W]; null: as stored (128x128 here)
     crop: 0.9                   # random crops of 0.9 x the side in training, centred after
     pool: keypoints             # image features: spatial-softmax keypoints, or avg
     inference_steps: 16         # DDIM steps when sampling
@@ -75,15 +75,15 @@ experiments:
     n_action_steps: 8
     val_ratio: 0.1              # used where the source has no train/valid filter keys
     seed: 0
-    steps: 150                  # short, for the sample (the paper's recipe trains far longer)
-    batch_size: 32
+    steps: 100                  # short, for the sample (the paper trains far longer)
+    batch_size: 16
     lr: 1.0e-4
     warmup_steps: 10            # the paper: 500
     down_dims: [64, 128, 256]   # diffusion_policy's CNN: [256, 512, 1024]
     kernel_size: 5
     n_groups: 8
     step_embed_dim: 128
-    image_size: [64, 64]        # frames resized to [H, W]; null: as stored (128x128 here)
+    image_size: [32, 32]        # frames resized to [H, W]; null: as stored (128x128 here)
     crop: 0.9                   # random crops of 0.9 x the side in training, centred after
     pool: keypoints             # image features: spatial-softmax keypoints, or avg
     inference_steps: 16         # DDIM steps when sampling

@@ -16,6 +16,9 @@ mkdir -p data/raw
 # its masks and depth are not meaningful. Real weights: `s2 models download` (see README).
 [ -f models/tiny/detector/config.json ] || s2 models tiny models/tiny
 dvc repro
+# The policies dvc repro trained: S²-Diffusion (train@s2_rice, mask + depth) and the RGB baseline
+# (train@rgb_rice), evaluated offline on held-out rice episodes and on cereal; side by side:
+dvc metrics show
 for store in data/imported/*.zarr; do
   s2 inspect "$store"
 done

@@ -234,7 +234,7 @@ def test_checkpoints_of_another_version_or_with_objects_are_refused(
     assert not marker.exists()
     text = tmp_path / "notes.pt"
     text.write_text("not a checkpoint")
-    with pytest.raises(CheckpointError, match="notes.pt: not a readable torch checkpoint"):
+    with pytest.raises(CheckpointError, match=r"notes\.pt: not a readable torch checkpoint"):
         load_checkpoint(text)
     other = tmp_path / "other.pt"
     torch.save({"weights": torch.zeros(2)}, other)
