@@ -22,6 +22,9 @@ for store in data/imported/*.zarr data/datasets/*.zarr; do
   s2 inspect "$store" | head -n 12
 done
 s2 variant list
+# The policies dvc repro trained: S²-Diffusion (train@s2_rice, mask + depth) and the RGB baseline
+# (train@rgb_rice), evaluated offline on held-out rice episodes and on cereal; side by side:
+dvc metrics show
 mkdir -p previews
 for dataset in data/datasets/*.zarr; do
   s2 preview "$dataset" --out "previews/$(basename "$dataset" .zarr).png"
