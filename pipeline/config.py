@@ -75,6 +75,7 @@ class Hdf5SourceConfig:
     cameras: list[str] | None = None  # None: every obs/*_image key
     lowdim: list[str] | None = None  # None: every other obs/* key
     filter_key: str | None = None  # import only this mask/<key> subset
+    on_nonfinite: Literal["fail", "keep"] = "fail"  # NaN / inf in actions or obs: refuse, or keep
 
 
 @dataclass(frozen=True)
@@ -103,6 +104,12 @@ class BagSourceConfig:
     )  # seconds a stream may be stale at a grid time
     on_gap: Literal["drop", "fail"] = "drop"
     on_bad_stamp: Literal["log", "fail"] = "log"  # invalid header stamps: use log time, or fail
+    on_nonfinite: Literal["fail", "keep"] = (
+        "fail"  # NaN / inf in a state or action: refuse, or keep
+    )
+    # A bag whose index declares more messages than can be read: refuse, or import what can be
+    # read (the report counts what was lost).
+    on_lost_messages: Literal["fail", "import"] = "fail"
 
 
 SourceConfig = Hdf5SourceConfig | BagSourceConfig

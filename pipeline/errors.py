@@ -26,3 +26,37 @@ class StoreError(S2Error):
 
 class ModelError(S2Error):
     """A model cannot be found or loaded."""
+
+
+_ERRNO_ADVICE = {
+    "ENOENT": "no such file or folder",
+    "EACCES": "permission denied; check its permissions and those of its folder",
+    "EPERM": "operation not permitted; check its permissions and those of its folder",
+    "ENOSPC": "no space left on the device; free some space and run again",
+    "EDQUOT": "disk quota exceeded; free some space and run again",
+    "EROFS": "the file system is read-only; write the output elsewhere",
+    "EISDIR": "is a folder, where a file was expected",
+    "ENOTDIR": "part of this path is not a folder",
+    "EEXIST": "already exists",
+    "ENOTEMPTY": "the folder is not empty",
+    "EMFILE": "too many open files; raise the limit (ulimit -n) and run again",
+    "ENFILE": "too many open files on the system; run again later",
+    "EIO": "input/output error: the disk or the file may be damaged",
+    "ENAMETOOLONG": "the name is too long",
+    "ELOOP": "too many levels of symbolic links",
+    "EXDEV": "cannot move across file systems",
+    "ENXIO": "no such device",
+    "ETXTBSY": "the file is busy",
+}
+
+
+def os_error_message(exc: OSError, path: object = None) -> str:
+    """An OSError as `<path>: <what happened and what to do>`, without `[Errno N]`."""
+    import errno
+
+    name = errno.errorcode.get(exc.errno or -1, "")
+    what = _ERRNO_ADVICE.get(name) or (exc.strerror or str(exc) or type(exc).__name__).lower()
+    where = exc.filename if exc.filename is not None else path
+    if exc.filename2 is not None:
+        where = f"{exc.filename} -> {exc.filename2}"
+    return f"{where}: {what}" if where is not None else what

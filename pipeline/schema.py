@@ -36,6 +36,7 @@ ATTR_INPUTS = "inputs"  # derived stores: role -> what the input store was (see 
 ATTR_MODELS = "models"  # derived stores: role -> {"id", "revision", "weights_sha256", "smoke"}
 ATTR_CAMERAS = "cameras"  # the camera keys (imported) or the cameras a derived store covers
 ATTR_SMOKE = "smoke_models"  # True when any model behind the store was a tiny random one
+ATTR_GENERATION = "generation"  # a token of what the store holds (StoreWriter._generation)
 
 # Per-camera arrays of derived stores are named after the camera, as robomimic names depth
 # observations (`robot0_eye_in_hand_image` -> `robot0_eye_in_hand_depth`).

@@ -10,13 +10,11 @@ through zarr itself. `Store` opens a store and refuses kinds and versions it doe
 
 from __future__ import annotations
 
+import hashlib
 import json
-import os
 import queue
-import shutil
 import struct
 import threading
-import uuid
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,8 +27,9 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec
 
-from pipeline import __version__, schema
-from pipeline.errors import StoreError
+from pipeline import __version__, interrupts, schema, store_checks
+from pipeline.errors import StoreError, os_error_message
+from pipeline.outputs import claim_output
 
 _EMPTY = np.uint64(2**64 - 1)
 _CNAME: Literal["lz4"] = "lz4"
@@ -158,27 +157,42 @@ class _ArrayWriter:
 
 
 class StoreWriter:
-    """Write one store of a kind; use as a context manager and call `commit` at the end."""
+    """Write one store of a kind; use as a context manager and call `commit` at the end.
 
-    def __init__(self, path: str | Path, kind: str, *, force: bool = False) -> None:
+    The output is claimed first (`pipeline.outputs`: the input, --force and lock rules), so a
+    writer that cannot write leaves nothing behind, not even an empty partial folder.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        kind: str,
+        *,
+        force: bool = False,
+        inputs: Sequence[str | Path] = (),
+    ) -> None:
         if kind not in schema.KINDS:
             raise ValueError(f"unknown store kind {kind!r}")
         self.path = Path(path)
         self.kind = kind
-        if self.path.exists() and not force:
-            raise StoreError(f"{self.path}: already exists; pass --force to replace it")
-        if not self.path.parent.is_dir():
-            raise StoreError(f"{self.path.parent}: output folder does not exist")
-        for pattern in (".partial-*", ".old-*"):  # left by a killed run
-            for stale in self.path.parent.glob(f".{self.path.name}{pattern}"):
-                shutil.rmtree(stale, ignore_errors=True)
-        self.tmp = self.path.parent / f".{self.path.name}.partial-{uuid.uuid4().hex[:8]}"
-        self.group = zarr.open_group(self.tmp, mode="w-", zarr_format=3)
+        self.claim = claim_output(self.path, inputs=inputs, force=force)
+        self.tmp = self.claim.tmp
         self.arrays: dict[str, _ArrayWriter] = {}
         self.episode_ends: list[int] = []
         self._meta: dict[str, np.ndarray] = {}
         self._queue: queue.Queue[_Shard | None] = queue.Queue(maxsize=2)
         self._error: BaseException | None = None
+        self._cancel = False
+        self._threads: list[threading.Thread] = []
+        try:
+            self.group = zarr.open_group(self.tmp, mode="w-", zarr_format=3)
+        except BaseException as exc:
+            self.claim.close()  # removes whatever of the partial was made, releases the lock
+            if isinstance(exc, OSError):
+                raise StoreError(
+                    f"{self.path}: cannot start writing: {os_error_message(exc)}"
+                ) from None
+            raise
         # Two threads encode and write shards (Blosc releases the GIL) while the caller reads.
         self._threads = [
             threading.Thread(target=self._write_shards, daemon=True) for _ in range(WRITERS)
@@ -188,7 +202,7 @@ class StoreWriter:
 
     def _write_shards(self) -> None:
         while (item := self._queue.get()) is not None:
-            if self._error is not None:
+            if self._error is not None or self._cancel:
                 continue
             try:
                 item.write()
@@ -196,14 +210,19 @@ class StoreWriter:
                 self._error = exc
 
     def _stop_writers(self) -> None:
-        for _ in self._threads:
+        alive = [t for t in self._threads if t.is_alive()]
+        for _ in alive:
             self._queue.put(None)
-        for thread in self._threads:
+        for thread in alive:
             thread.join()
+        self._threads = []
 
     def _check(self) -> None:
+        interrupts.check()
         if self._error is not None:
-            raise StoreError(f"{self.path}: writing failed: {self._error}") from self._error
+            err = self._error
+            why = os_error_message(err) if isinstance(err, OSError) else str(err)
+            raise StoreError(f"{self.path}: writing failed: {why}") from err
 
     def add_array(self, name: str, row_shape: Sequence[int], dtype: Any) -> None:
         """Declare a per-frame array `data/<name>` with rows of `row_shape`."""
@@ -224,6 +243,7 @@ class StoreWriter:
 
     def end_episode(self) -> None:
         """Close the current episode; every array must have the same number of rows."""
+        self._check()
         counts = {k: a.rows for k, a in self.arrays.items()}
         if len(set(counts.values())) > 1:
             raise StoreError(f"{self.path}: arrays differ in length at episode end: {counts}")
@@ -291,20 +311,28 @@ class StoreWriter:
             schema.ATTR_PRODUCER: {"name": "s2-pipeline", "version": __version__},
             **attrs,
         }
+        full[schema.ATTR_GENERATION] = self._generation(full)
         json.dumps(full)  # attributes are JSON; fail here rather than half-way through zarr
         self.group.attrs.update(full)
-        old = None
-        if self.path.exists():
-            old = self.path.parent / f".{self.path.name}.old-{uuid.uuid4().hex[:8]}"
-            os.rename(self.path, old)
-        os.rename(self.tmp, self.path)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        self.claim.commit()
+        self.claim.close()
         return self.path
 
+    def _generation(self, attrs: dict[str, Any]) -> str:
+        """A token naming what this store holds: the same inputs, params and code give the same
+        token (so a rerun stays byte-identical), a different store another. Readers name it
+        when the store they read is replaced."""
+        layout = {k: [a.rows, list(a.row_shape), a.dtype.str] for k, a in self.arrays.items()}
+        basis = json.dumps(
+            [attrs, layout, self.episode_ends, sorted(self._meta)], sort_keys=True, default=str
+        )
+        return hashlib.sha256(basis.encode()).hexdigest()[:16]
+
     def abort(self) -> None:
+        """Stop the shard threads and remove the partial store (also on Ctrl-C or SIGTERM)."""
+        self._cancel = True
         self._stop_writers()
-        shutil.rmtree(self.tmp, ignore_errors=True)
+        self.claim.close()
 
     def __enter__(self) -> StoreWriter:
         return self
@@ -315,22 +343,32 @@ class StoreWriter:
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
-        if self.tmp.exists():  # not committed: an error, or the caller gave up
+        if not self.claim.committed:  # an error, an interrupt, or the caller gave up
             self.abort()
+        self.claim.close()
 
 
 class Store:
-    """A schema-v1 store opened for reading."""
+    """A schema-v1 store opened for reading.
+
+    Its structure is checked at open and every read checks that the store was not replaced
+    meanwhile (`pipeline.store_checks`); damage and replacement are `StoreError`s.
+    """
 
     def __init__(self, path: str | Path, kind: str | None = None) -> None:
         self.path = Path(path)
         if not (self.path / "zarr.json").is_file():
-            raise StoreError(f"{self.path}: not a zarr store (no zarr.json)")
+            why = "it does not exist" if not self.path.exists() else "no zarr.json"
+            raise StoreError(f"{self.path}: not a zarr store ({why})")
+        self._identity = store_checks.identity(self.path)
         try:
             self.group = zarr.open_group(self.path, mode="r")
+            self.attrs: dict[str, Any] = dict(self.group.attrs)
         except Exception as exc:  # zarr raises many types for a damaged store
-            raise StoreError(f"{self.path}: cannot open as zarr v3: {exc}") from None
-        self.attrs: dict[str, Any] = dict(self.group.attrs)
+            raise StoreError(
+                f"{self.path}: cannot open as zarr v3 ({store_checks._first_line(exc)}); the "
+                "store is damaged: rebuild it"
+            ) from None
         found = self.attrs.get(schema.ATTR_SCHEMA)
         why = schema.check_kind(found, self.attrs.get(schema.ATTR_VERSION))
         if why:
@@ -338,14 +376,26 @@ class Store:
         if kind is not None and found != kind:
             raise StoreError(f"{self.path}: is a {found!r} store; expected a {kind!r} store")
         self.kind: str = str(found)
+        self.generation = self.attrs.get(schema.ATTR_GENERATION)
         missing = [
             n
             for n in (schema.EPISODE_ENDS, *schema.required_arrays(self.kind, self.attrs))
-            if n not in self.group
+            if not self._has(n)
         ]
         if missing:
             raise StoreError(f"{self.path}: {found} store lacks {', '.join(missing)}")
-        self.episode_ends: np.ndarray = self.read(schema.EPISODE_ENDS)
+        self.episode_ends: np.ndarray = store_checks.check_episode_ends(
+            self, self.read(schema.EPISODE_ENDS)
+        )
+        store_checks.validate(self)
+
+    def _has(self, name: str) -> bool:
+        return store_checks.guarded(self, name, lambda: name in self.group)
+
+    def check_current(self) -> None:
+        """Raise if the store at `path` is no longer the one opened (it was replaced)."""
+        if store_checks.identity(self.path) != self._identity:
+            raise StoreError(store_checks.replaced_message(self.path, self.generation))
 
     @property
     def n_episodes(self) -> int:
@@ -358,21 +408,32 @@ class Store:
     def array(self, name: str) -> zarr.Array:
         """An array by its full name (`data/action`) or its name under data/ (`action`)."""
         key = name if "/" in name else f"{schema.DATA}/{name}"
-        node = self.group.get(key)
+        node = store_checks.guarded(self, f"the metadata of {key}", lambda: self.group.get(key))
         if not isinstance(node, zarr.Array):
             raise StoreError(f"{self.path}: no array {key}; it has {', '.join(self.data_keys())}")
         return node
 
     def read(self, name: str) -> np.ndarray:
         """The whole of a (small) array, e.g. one under meta/."""
-        return np.asarray(self.array(name)[...])
+        arr = self.array(name)
+        return store_checks.guarded(self, name, lambda: np.asarray(arr[...]))
+
+    def read_rows(self, name: str, rows: slice) -> np.ndarray:
+        """Rows of an array, checked: a damaged chunk or a replaced store is a StoreError."""
+        arr = self.array(name)
+        return store_checks.guarded(
+            self, f"{arr.path}[{rows.start}:{rows.stop}]", lambda: np.asarray(arr[rows])
+        )
 
     def data_keys(self) -> list[str]:
-        data = self.group.get(schema.DATA)
-        return sorted(data.array_keys()) if isinstance(data, zarr.Group) else []
+        def keys() -> list[str]:
+            data = self.group.get(schema.DATA)
+            return sorted(data.array_keys()) if isinstance(data, zarr.Group) else []
+
+        return store_checks.guarded(self, "the list of arrays", keys)
 
     def meta_strings(self, name: str) -> list[str]:
-        if name not in self.group:
+        if not self._has(name):
             return [""] * self.n_episodes
         return [str(s) for s in self.read(name)]
 
@@ -381,13 +442,20 @@ class Store:
         return self.meta_strings(schema.EPISODE_NAME)
 
     def filter_keys(self) -> dict[str, list[int]]:
-        node = self.group.get(schema.FILTER_PREFIX.rstrip("/"))
+        prefix = schema.FILTER_PREFIX.rstrip("/")
+        node = store_checks.guarded(self, prefix, lambda: self.group.get(prefix))
         if not isinstance(node, zarr.Group):
             return {}
-        return {
-            k: [int(i) for i in self.read(f"{schema.FILTER_PREFIX}{k}")]
-            for k in sorted(node.array_keys())
-        }
+        out = {}
+        for k in store_checks.guarded(self, prefix, lambda: sorted(node.array_keys())):
+            values = self.read(f"{schema.FILTER_PREFIX}{k}")
+            if values.ndim != 1 or values.dtype.kind not in "iu":
+                raise StoreError(
+                    f"{self.path}: {schema.FILTER_PREFIX}{k} is {values.dtype} {values.shape}; "
+                    "expected episode indices: the store is damaged, rebuild it"
+                )
+            out[k] = [int(i) for i in values]
+        return out
 
     def episode_slice(self, i: int) -> slice:
         start = int(self.episode_ends[i - 1]) if i > 0 else 0
@@ -411,7 +479,7 @@ class Store:
         if not 0 <= i < self.n_episodes:
             raise StoreError(f"{self.path}: no episode {i}; it has {self.n_episodes}")
         sl = self.episode_slice(i)
-        return {k: np.asarray(self.array(k)[sl]) for k in keys}
+        return {k: self.read_rows(k, sl) for k in keys}
 
     def iter_episodes(
         self, keys: Sequence[str], episodes: Sequence[int] | None = None
@@ -433,12 +501,16 @@ class Store:
             raise StoreError(f"{self.path}: frame {bad[0]} is out of range ({arr.shape[0]} frames)")
         if not len(indices):
             return np.zeros((0, *arr.shape[1:]), np.uint8)
-        return np.stack([np.asarray(arr[int(i)]) for i in indices])
+        return store_checks.guarded(
+            self,
+            f"frames of {camera}",
+            lambda: np.stack([np.asarray(arr[int(i)]) for i in indices]),
+        )
 
     def stats(self, array: str) -> dict[str, np.ndarray]:
         """The per-episode statistics of `array` (`pipeline.stats`), as stored."""
         keys = {k: schema.stats_key(array, k) for k in schema.STATS}
-        missing = [v for v in keys.values() if v not in self.group]
+        missing = [v for v in keys.values() if not self._has(v)]
         if missing:
             raise StoreError(f"{self.path}: has no statistics for {array} ({missing[0]})")
         return {k: self.read(v) for k, v in keys.items()}
@@ -460,6 +532,22 @@ class Store:
         }
 
     def iter_arrays(self) -> Iterator[tuple[str, zarr.Array]]:
-        for name, node in sorted(self.group.members(max_depth=None)):
+        members = store_checks.guarded(
+            self, "the metadata of its arrays", lambda: sorted(self.group.members(max_depth=None))
+        )
+        for name, node in members:
             if isinstance(node, zarr.Array):
                 yield name, node
+
+    def verify(self) -> int:
+        """Read every chunk of every array (`s2 inspect --verify`); return the bytes read."""
+        total = 0
+        for name, arr in self.iter_arrays():
+            step = arr.shards[0] if arr.shards else arr.chunks[0] if arr.ndim else 1
+            if arr.ndim == 0:
+                self.read(name)
+                continue
+            for start in range(0, arr.shape[0], max(1, step)):
+                rows = self.read_rows(name, slice(start, min(start + step, arr.shape[0])))
+                total += rows.nbytes
+        return total

@@ -221,7 +221,7 @@ def test_bad_inputs(tmp_path: Path) -> None:
         _expect(
             write_robomimic(tmp_path / "nan.hdf5", {"demo_1": random_demo(rng, 2), "demo_2": demo}),
             tmp_path,
-            r"demo_2: actions contain NaN or inf \(first at step 3\)",
+            r"demo_2 step 3: actions holds NaN or inf",
         )
 
     _expect(

@@ -647,7 +647,7 @@ def test_bad_input_fails_clearly_and_writes_nothing(tmp_path):
         "carries geometry_msgs/msg/TwistStamped, not sensor_msgs/Image",
     )
     _fails([good], out, cfg(size="big"), "expected HxW")
-    _fails([good], out, cfg(fps=0), "fps must be a positive number")
+    _fails([good], out, cfg(fps=0), "fps is 0.0; it must be between 0.001 and 10000.0")
     _fails([tmp_path / "missing.bag"], out, cfg(), "missing.bag: not found")
     (tmp_path / "notes.txt").write_text("x")
     _fails([tmp_path / "notes.txt"], out, cfg(), "not a bag")
@@ -774,10 +774,15 @@ def test_sample_bags_import_like_the_scene(tmp_path):
             np.testing.assert_allclose(state[k], bag_sample.joint_positions(s.eef_pos), atol=1e-5)
             diff = np.abs(images[k].astype(int) - s.images["robot0_eye_in_hand"]).mean()
             assert diff == 0 if i % 2 == 0 else diff < 4  # odd episodes are JPEG
-    with pytest.raises(StoreError, match="not empty; pass --force"):
+    with pytest.raises(StoreError, match="already exists; pass --force"):
         bag_sample.write_sample_bags(tmp_path / "raw", "rice", episodes=1)
     assert len(bag_sample.write_sample_bags(tmp_path / "raw", "rice", 1, force=True)) == 1
-    assert [p.name for p in (tmp_path / "raw").iterdir()] == ["episode_0.bag"]
+    names = sorted(p.name for p in (tmp_path / "raw").iterdir())
+    assert names == [bag_sample.MARKER, "episode_0.bag"]
+    (tmp_path / "raw" / "mine.bag").write_bytes(b"a bag the user put there")
+    with pytest.raises(StoreError, match=r"holding \.s2-sample-bags\.json, episode_0\.bag, mine"):
+        bag_sample.write_sample_bags(tmp_path / "raw", "rice", 1, force=True)
+    assert (tmp_path / "raw" / "mine.bag").exists()
 
 
 def test_cli_sample_info_import(tmp_path, capsys):

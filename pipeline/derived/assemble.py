@@ -70,7 +70,7 @@ def build_dataset(
     bar = tqdm(
         total=src.n_frames, desc=f"assemble {cfg.variant}", unit="frame", disable=not progress
     )
-    with StoreWriter(out, "dataset", force=force) as writer:
+    with StoreWriter(out, "dataset", force=force, inputs=[imported, depth, mask]) as writer:
         for i in range(src.n_episodes):
             rows = src.episode(i, lowdim)
             m = msk.episode(i, [schema.mask_key(c) for c in cameras])

@@ -67,7 +67,7 @@ def run_model_stage(
     if smoke:
         log.warning("%s: %s", stage, SMOKE_WARNING)
     items = plan_items(imported, frames_per_task)
-    with StoreWriter(out, kind, force=force) as writer:
+    with StoreWriter(out, kind, force=force, inputs=[imported.path]) as writer:
         run_tasks(executor, task, items, writer, finish=finish, desc=stage, progress=progress)
         writer.copy_episode_meta(imported)
         writer.commit(attrs)

@@ -10,7 +10,7 @@ other step and a command holds until the next step, as a teleoperation loop does
 
 from __future__ import annotations
 
-import shutil
+import json
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -24,8 +24,8 @@ from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
 from pipeline.errors import StoreError
+from pipeline.outputs import claim_output
 from pipeline.samples.scene import FPS, scoop_episode
-from pipeline.sources.bag_files import find_bags
 
 IMAGE_TOPIC = "/camera/color/image_raw"
 STATE_TOPIC = "/franka/joint_states"
@@ -33,6 +33,7 @@ ACTION_TOPIC = "/servo/ee_velocity_cmd"
 JOINTS = [f"panda_joint{i}" for i in range(1, 8)]
 CAMERA_HZ, JOINT_HZ, COMMAND_HZ = 10.0, 100.0, 50.0
 FORMATS = ("ros1", "sqlite3", "mcap")
+MARKER = ".s2-sample-bags.json"  # what the folder holds; hidden, so not taken for a bag
 # A made-up but smooth arm: joint angles as an affine map of the spoon tip position.
 _Q0 = np.array([0.0, -0.6, 0.0, -2.2, 0.0, 1.6, 0.8])
 _W = np.array(
@@ -67,36 +68,42 @@ def sample_format(index: int) -> tuple[str, bool]:
 def write_sample_bags(
     out_dir: Path, instance: str = "rice", episodes: int = 6, seed: int = 0, force: bool = False
 ) -> list[Path]:
-    """Write `episodes` scooping episodes of `instance` as bags in `out_dir`; return their paths."""
+    """Write `episodes` scooping episodes of `instance` as bags in `out_dir`; return their paths.
+
+    The folder is written whole into a partial sibling and renamed into place, with a note
+    (`MARKER`) listing what it holds: `--force` replaces only such a folder.
+    """
     out_dir = Path(out_dir)
     if episodes < 1:
         raise StoreError(f"{out_dir}: --episodes must be at least 1")
-    _clear(out_dir, force)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for i in range(episodes):
-        fmt, jpeg = sample_format(i)
-        path = out_dir / (f"episode_{i}.bag" if fmt == "ros1" else f"episode_{i}")
-        rng = np.random.default_rng([seed, i])
-        steps = int(rng.integers(80, 101))
-        start = (1_700_000_000 + 1000 * (seed % 1000) + 100 * i) * _NS
-        records = _records(instance, steps, seed * 1000 + i, start, jpeg, rng)
-        _write(path, fmt, sorted(records, key=lambda r: (r[0], r[1])))
-        paths.append(path)
-    return paths
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    names = []
+    with claim_output(
+        out_dir, force=force, owned=is_sample_folder, what="folder of sample bags"
+    ) as claim:
+        claim.tmp.mkdir()
+        for i in range(episodes):
+            fmt, jpeg = sample_format(i)
+            name = f"episode_{i}.bag" if fmt == "ros1" else f"episode_{i}"
+            rng = np.random.default_rng([seed, i])
+            steps = int(rng.integers(80, 101))
+            start = (1_700_000_000 + 1000 * (seed % 1000) + 100 * i) * _NS
+            records = _records(instance, steps, seed * 1000 + i, start, jpeg, rng)
+            _write(claim.tmp / name, fmt, sorted(records, key=lambda r: (r[0], r[1])))
+            names.append(name)
+        note = {"written_by": "s2 sample bags", "instance": instance, "seed": seed, "bags": names}
+        (claim.tmp / MARKER).write_text(json.dumps(note, indent=1) + "\n")
+        claim.commit()
+    return [out_dir / n for n in names]
 
 
-def _clear(out_dir: Path, force: bool) -> None:
-    """Refuse to write into a non-empty folder, or, with force, one holding other than bags."""
-    if not out_dir.exists() or not any(out_dir.iterdir()):
-        return
-    if not force:
-        raise StoreError(f"{out_dir}: not empty; pass --force to replace its bags")
-    bags = {b.path for b in find_bags([out_dir])}
-    if others := sorted(p.name for p in out_dir.iterdir() if p not in bags):
-        raise StoreError(f"{out_dir}: holds {others[0]}, which is not a bag; not replacing it")
-    for path in bags:
-        shutil.rmtree(path) if path.is_dir() else path.unlink()
+def is_sample_folder(path: Path) -> bool:
+    """A folder `write_sample_bags` wrote, holding nothing else: what `--force` may replace."""
+    try:
+        listed = set(json.loads((path / MARKER).read_text())["bags"]) | {MARKER}
+        return {p.name for p in path.iterdir()} <= listed
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
 
 
 def _records(

@@ -14,8 +14,11 @@ from typing import Any
 import h5py
 import numpy as np
 
-from pipeline.errors import SourceError, StoreError
+from pipeline.errors import SourceError
+from pipeline.outputs import claim_output
 from pipeline.samples import scene
+
+DESCRIPTION = "s2-pipeline synthetic"
 
 
 def write_sample_hdf5(
@@ -37,18 +40,13 @@ def write_sample_hdf5(
     out = Path(out)
     if demos < 1:
         raise SourceError(f"{out}: --demos must be at least 1")
-    if out.exists() and not force:
-        raise StoreError(f"{out}: already exists; pass --force to replace it")
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.partial")
     rng = np.random.default_rng(seed)
     opts: dict[str, Any] = {"compression": "gzip", "compression_opts": 4} if compress else {}
-    try:
-        with h5py.File(tmp, "w") as f:
+    with claim_output(out, force=force, owned=is_sample_hdf5, what="sample file") as claim:
+        with h5py.File(claim.tmp, "w") as f:
             f.attrs["synthetic"] = True
-            f.attrs["description"] = (
-                f"s2-pipeline synthetic {instance} scooping sample (not real data)"
-            )
+            f.attrs["description"] = f"{DESCRIPTION} {instance} scooping sample (not real data)"
             data = f.create_group("data")
             env_args = {
                 "env_name": "ScoopBowlToBowl",
@@ -98,7 +96,15 @@ def write_sample_hdf5(
             n_valid = max(1, demos // 5) if demos > 1 else 0
             f.create_dataset("mask/train", data=np.array(names[: demos - n_valid], dtype="S"))
             f.create_dataset("mask/valid", data=np.array(names[demos - n_valid :], dtype="S"))
-        tmp.replace(out)
-    finally:
-        tmp.unlink(missing_ok=True)
+        claim.commit()
     return out
+
+
+def is_sample_hdf5(path: Path) -> bool:
+    """A file this writer wrote (what `--force` may replace): its attributes say so."""
+    try:
+        with h5py.File(path, "r") as f:
+            text = f.attrs.get("description", "")
+            return bool(f.attrs.get("synthetic")) and str(text).startswith(DESCRIPTION)
+    except Exception:  # not HDF5, unreadable, damaged: not ours to replace
+        return False

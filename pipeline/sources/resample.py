@@ -80,14 +80,19 @@ class Aligner:
         self.delay[role] = max(self.delay.get(role, now - t), now - t)
         return self._drain(now)
 
+    def _first_slot_at(self, t: int) -> int:
+        """Index of the first grid time at or after t."""
+        return 0 if t <= self.t0 else -(-(t - self.t0) // self.period)
+
     def finish(self) -> list[tuple[int, dict[str, Any]]]:
         """All samples are in: decide the rest of the grid, up to the last sample."""
         if len(self.seen) < len(self.roles):
             return []
         end = max(self.seen.values())
+        limit = self._slots(end)
         out = []
-        while self.grid(self.k) <= end:
-            out += self._decide(self.grid(self.k))
+        while self.k < limit:
+            out += self._decide(self.grid(self.k), limit)
         if self.gap_start is not None:  # gaps before the end are real; after it, no grid
             self._confirm(min(self.k, self._slots(end)) - self.gap_start)
         return out
@@ -96,15 +101,18 @@ class Aligner:
         out: list[tuple[int, dict[str, Any]]] = []
         if len(self.seen) < len(self.roles):
             return out
-        while True:
-            g = self.grid(self.k)
-            for r in self.roles:
-                if g < self.seen[r] or g < now - self.delay[r] - self.slack:
-                    continue  # r has a later sample, or any still to come would be late
-                return out
-            out += self._decide(g)
+        # Grid time g is decided once every stream has a later sample or any sample still to
+        # come would be late: g < max(seen, now - delay - slack) for every stream.
+        horizon = min(max(self.seen[r], now - self.delay[r] - self.slack) for r in self.roles)
+        limit = self._slots(horizon - 1)
+        while self.k < limit:
+            out += self._decide(self.grid(self.k), limit)
+        return out
 
-    def _decide(self, g: int) -> list[tuple[int, dict[str, Any]]]:
+    def _decide(self, g: int, limit: int) -> list[tuple[int, dict[str, Any]]]:
+        """Decide grid time g (index k). A run of frames that cannot change (before a stream's
+        first sample, or stale until some stream's next sample) is decided at once, up to
+        `limit`: a bag with a jump of years in its stamps costs one step, not billions."""
         self.k += 1
         values: dict[str, Any] = {}
         stale: GapError | None = None
@@ -112,8 +120,10 @@ class Aligner:
             hist = self.hist[r]
             while len(hist) > 1 and hist[1][0] <= g:
                 hist.popleft()
-            if not hist or hist[0][0] > g:
-                return []  # a stream has nothing yet at g: before the grid really starts
+            if not hist or hist[0][0] > g:  # a stream has nothing yet: before the grid starts
+                if hist:
+                    self.k = max(self.k, min(limit, self._first_slot_at(hist[0][0])))
+                return []
             t, values[r] = hist[0]
             if stale is None and g - t > self.tol:
                 stale = GapError(r, g, g - t)
@@ -121,6 +131,9 @@ class Aligner:
             if self.gap_start is None:
                 self.gap_start, self.first_gap = self.k - 1, stale
                 self.any_gap = self.any_gap or stale
+            upcoming = [h[1][0] for h in self.hist.values() if len(h) > 1]
+            until = self._first_slot_at(min(upcoming)) if upcoming else limit
+            self.k = max(self.k, min(limit, until))
             return []
         if self.gap_start is not None:
             self._confirm(self.k - 1 - self.gap_start)

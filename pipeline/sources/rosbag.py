@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import math
 import re
 import struct
 import tempfile
@@ -46,10 +45,12 @@ from rosbags.typesys.store import Typestore
 from tqdm import tqdm
 
 from pipeline import schema
-from pipeline.config import BagSourceConfig
-from pipeline.errors import ConfigError, S2Error, SourceError, StoreError
+from pipeline.config import BagSourceConfig, parse_section
+from pipeline.errors import ConfigError, S2Error, SourceError, os_error_message
+from pipeline.outputs import check_output
 from pipeline.sources.bag_files import Bag, Stager, find_bags
 from pipeline.sources.digest import BackgroundDigests, combined_sha256
+from pipeline.sources.nonfinite import NonFinite
 from pipeline.sources.resample import Aligner, GapError
 from pipeline.store import StoreWriter
 
@@ -75,6 +76,9 @@ NUMERIC = frozenset(
 HEADER = "std_msgs/msg/Header"
 ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"  # CDR payloads start with 0x00: never mistaken for zstd
 OPTION = {"image": "image_topic", "state": "state_topic", "action": "action_topic"}
+MAX_SLACK_NS = 2_000_000_000  # how long a stalled stream may hold the grid back
+MAX_FRAMES_PER_IMAGE = 50  # upsampling beyond this is a mistake (or a far-off stamp)
+MIN_FRAME_LIMIT = 1000
 
 
 # ---------------------------------------------------------------------------------------------
@@ -94,6 +98,12 @@ def _ros2_store() -> Typestore:
 
 @contextlib.contextmanager
 def _open(bag: Bag, stager: Stager) -> Iterator[AnyReader]:
+    for path in bag.storage:
+        try:
+            with path.open("rb") as f:
+                f.read(1)
+        except OSError as exc:
+            raise SourceError(f"cannot read the bag: {os_error_message(exc, path)}") from None
     paths = stager.paths(bag)
     try:
         reader = AnyReader(paths, default_typestore=_ros2_store() if bag.ros2 else None)
@@ -159,7 +169,13 @@ def _messages(
                     "is damaged or truncated"
                 ) from exc
             if bag.ros2 and raw[:4] == ZSTD_MAGIC:  # rosbag2 'message' compression
-                raw = zstd.decompress(raw)
+                try:
+                    raw = zstd.decompress(raw)
+                except (zstd.ZstdError, ValueError, MemoryError) as exc:
+                    raise SourceError(
+                        f"{bag.path}: a message on {conn.topic} at log time {t / 1e9:.3f} s does "
+                        f"not decompress ({_first_line(exc)}); the bag is damaged"
+                    ) from exc
             yield conn, t, raw
     finally:
         it.close()
@@ -265,7 +281,7 @@ def decode_image(msg: Any, where: str) -> np.ndarray:
             raise SourceError(
                 f"{where}: cannot decode a CompressedImage of format {fmt!r}"
             ) from exc
-        if img is None:
+        if img is None or img.size == 0:
             raise SourceError(f"{where}: cannot decode a CompressedImage of format {fmt!r}")
         if img.dtype != np.uint8:
             img = (img // 257).astype(np.uint8)
@@ -273,6 +289,8 @@ def decode_image(msg: Any, where: str) -> np.ndarray:
         codes = {1: cv2.COLOR_GRAY2RGB, 3: cv2.COLOR_BGR2RGB, 4: cv2.COLOR_BGRA2RGB}
         return np.asarray(cv2.cvtColor(img, codes[channels]))
     encoding = str(msg.encoding)
+    if msg.width == 0 or msg.height == 0:
+        raise SourceError(f"{where}: an image is {msg.height}x{msg.width} pixels (empty)")
     try:
         img = message_to_cvimage(_unpadded(msg, where), "rgb8")
     except (ImageError, cv2.error, ValueError, TypeError) as exc:
@@ -462,6 +480,8 @@ class EpisodeReport:
     start_ns: int  # first grid time on that clock
     warnings: list[str] = field(default_factory=list)
     sha256: str = ""  # combined_sha256 of the bag's files
+    lost: dict[str, int] = field(default_factory=dict)  # per topic: declared, but unreadable
+    nonfinite: dict[str, int] = field(default_factory=dict)  # per array: NaN / inf kept
 
 
 @dataclass
@@ -480,7 +500,12 @@ class BagImportReport:
         return sum(e.dropped for e in self.episodes)
 
     def summary(self) -> str:
-        return f"{len(self.episodes)} episodes, {self.frames} frames, {self.dropped} dropped"
+        lost = sum(sum(e.lost.values()) for e in self.episodes)
+        kept = sum(sum(e.nonfinite.values()) for e in self.episodes)
+        extra = (f", {lost} unreadable messages" if lost else "") + (
+            f", {kept} non-finite values kept" if kept else ""
+        )
+        return f"{len(self.episodes)} episodes, {self.frames} frames, {self.dropped} dropped{extra}"
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -507,10 +532,6 @@ def check_config(cfg: BagSourceConfig) -> None:
             "bags: no action topic: an imported store must have data/action (schema v1); pass "
             "--action-topic (params: action_topic), e.g. the end-effector velocity commands"
         )
-    if not (math.isfinite(cfg.fps) and cfg.fps > 0):
-        raise ConfigError(f"bags: fps must be a positive number, got {cfg.fps}")
-    if not (math.isfinite(cfg.tolerance) and cfg.tolerance >= 0):
-        raise ConfigError(f"bags: tolerance must be >= 0 seconds, got {cfg.tolerance}")
     if not re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.-]*", cfg.image_key) or cfg.image_key in (
         "state",
         "action",
@@ -619,9 +640,11 @@ def _read_episode(
         t0,
         period=round(1e9 / cfg.fps),
         tolerance=tol,
-        slack=tol if use_header else 0,
+        # How long a stalled stream holds frames back: bounded, so that memory is too.
+        slack=min(tol, MAX_SLACK_NS) if use_header else 0,
         fail_on_gap=cfg.on_gap == "fail",
     )
+    read: Counter[int] = Counter()  # messages read per connection, against the declared counts
     by_topic: dict[str, list[_Stream]] = {}
     conns: dict[int, Connection] = {}
     for s in streams.values():
@@ -650,6 +673,7 @@ def _read_episode(
     bar.set_postfix_str(bag.name)
     try:
         for conn, now, raw in _messages(reader, list(conns.values()), bag):
+            read[id(conn)] += 1
             msg = None
             for s in by_topic[conn.topic]:
                 t = clock(s, conn, raw, now)
@@ -662,11 +686,11 @@ def _read_episode(
                         continue
                     _check_dim(vectors[s.role], value, f"{bag.path}: {s.topic}")
                 k = aligner.k
-                for _, values in aligner.push(s.role, t, now, value):
-                    sink.frame(values)
+                for g, values in aligner.push(s.role, t, now, value):
+                    sink.frame(g, values)
                 bar.update(aligner.k - k)
-        for _, values in aligner.finish():
-            sink.frame(values)
+        for g, values in aligner.finish():
+            sink.frame(g, values)
     except GapError as gap:
         s = streams[gap.role]
         raise SourceError(
@@ -674,8 +698,11 @@ def _read_episode(
             f"{(gap.t - t0) / 1e9:.3f} s (its latest is {gap.age / 1e9:.3f} s old); raise "
             "--tolerance, or pass --on-gap drop to drop such frames"
         ) from None
+    lost = _lost(bag, list(conns.values()), read, cfg)
     if aligner.frames == 0:
         raise SourceError(_why_empty(bag, streams, aligner, t0))
+    for topic, n in lost.items():
+        notes.append(f"{topic}: {n} messages declared in the bag's index could not be read")
     for topic, n in bad.items():
         notes.append(f"{topic}: {n} invalid header stamps replaced by log time")
     for topic, n in skipped.items():
@@ -691,7 +718,29 @@ def _read_episode(
         clock="header" if use_header else "log",
         start_ns=t0,
         warnings=notes,
+        lost=lost,
     )
+
+
+def _lost(
+    bag: Bag, conns: list[Connection], read: Counter[int], cfg: BagSourceConfig
+) -> dict[str, int]:
+    """Messages the bag's index (mcap summary, ROS1 chunk index, sqlite table) declares on
+    these connections but that could not be read; refused unless on_lost_messages: import."""
+    lost: Counter[str] = Counter()
+    for conn in conns:
+        if conn.msgcount > read[id(conn)]:
+            lost[conn.topic] += conn.msgcount - read[id(conn)]
+    if lost and cfg.on_lost_messages == "fail":
+        topic, n = next(iter(lost.items()))
+        declared = sum(c.msgcount for c in conns if c.topic == topic)
+        raise SourceError(
+            f"{bag.path}: its index declares {declared} messages on {topic} but only "
+            f"{declared - n} can be read: the file is damaged (try `mcap recover` or "
+            "`rosbag reindex` on a copy); pass --on-lost-messages import "
+            "(on_lost_messages: import) to import what can be read"
+        )
+    return dict(lost)
 
 
 def _check_dim(vector: _Vector, value: np.ndarray, where: str) -> None:
@@ -718,39 +767,61 @@ def _why_empty(bag: Bag, streams: dict[str, _Stream], aligner: Aligner, t0: int)
 
 
 class _Sink:
-    """Appends aligned frames to the store; arrays are declared from the first frame."""
+    """Appends aligned frames to the store; arrays are declared from the first frame.
+
+    Vectors pass the importers' one non-finite policy (`NonFinite`), and an episode may make
+    at most `MAX_FRAMES_PER_IMAGE` frames per image message (a far-off stamp with a huge
+    tolerance would otherwise repeat one image for years of grid)."""
 
     def __init__(self, writer: StoreWriter, cfg: BagSourceConfig) -> None:
         self.writer = writer
         self.key = cfg.image_key
         self.size = parse_size(cfg.size)
+        self.fps = cfg.fps
         self.shape: tuple[int, ...] | None = None
         self.native: tuple[int, int] | None = None
         self.reader: AnyReader | None = None
         self.bag: Bag | None = None
         self.last: tuple[bytes, np.ndarray] | None = None  # one image decoded per message
+        self.finite = NonFinite(cfg.on_nonfinite)
+        self.topics = {"state": cfg.state_topic, "action": cfg.action_topic}
+        self.frames = self.limit = self.images = 0
 
-    def begin(self, reader: AnyReader, bag: Bag) -> None:
+    def begin(self, reader: AnyReader, bag: Bag, images: int) -> None:
         self.reader, self.bag, self.last = reader, bag, None
+        self.finite = NonFinite(self.finite.policy)
+        self.images = images
+        self.frames, self.limit = 0, max(MIN_FRAME_LIMIT, MAX_FRAMES_PER_IMAGE * images)
 
-    def frame(self, values: dict[str, Any]) -> None:
+    def frame(self, g: int, values: dict[str, Any]) -> None:
         raw, conn = values["image"]
+        assert self.reader is not None and self.bag is not None
+        self.frames += 1
+        if self.frames > self.limit:
+            raise SourceError(
+                f"{self.bag.path}: --fps {self.fps:g} makes more than {self.limit} frames of "
+                f"{self.images} images; lower --fps or --tolerance, "
+                "or look for a message whose time stamp is far from the others (s2 bags info)"
+            )
         if self.last is None or self.last[0] is not raw:
-            assert self.reader is not None and self.bag is not None
             where = f"{self.bag.path}: {conn.topic}"
             msg = _deserialize(self.reader, raw, conn, self.bag)
             self.last = (raw, self._sized(decode_image(msg, where), where))
         img = self.last[1]
+        vectors = {
+            r: values[r][None].astype(np.float32) for r in ("state", "action") if r in values
+        }
+        for role, rows in vectors.items():
+            where = f"{self.bag.path}: {self.topics[role]} at {g / 1e9:.3f} s"
+            self.finite.check(role, rows, lambda row, where=where: where)
         if self.shape is None:
             self.shape = img.shape
             self.writer.add_array(self.key, img.shape, np.uint8)
-            for role in ("state", "action"):
-                if role in values:
-                    self.writer.add_array(role, (len(values[role]),), np.float32)
+            for role, rows in vectors.items():
+                self.writer.add_array(role, rows.shape[1:], np.float32)
         self.writer.append(self.key, img[None])
-        for role in ("state", "action"):
-            if role in values:
-                self.writer.append(role, values[role][None].astype(np.float32))
+        for role, rows in vectors.items():
+            self.writer.append(role, rows)
 
     def _sized(self, img: np.ndarray, where: str) -> np.ndarray:
         h, w = img.shape[:2]
@@ -799,9 +870,9 @@ def import_bags(
     used: `paths` say where the bags are.
     """
     out = Path(out)
+    cfg = parse_section(BagSourceConfig, asdict(cfg), "bags")  # one validation, flags or params
     check_config(cfg)
-    if out.exists() and not force:
-        raise StoreError(f"{out}: already exists; pass --force to replace it")
+    check_output(out, inputs=paths, force=force)
     bags = find_bags(paths)
     with tempfile.TemporaryDirectory(prefix="s2-bags-") as tmp:
         stager = Stager(Path(tmp))
@@ -840,14 +911,15 @@ def _write(
     vectors = _vectors(cfg)
     episodes = []
     topics: dict[str, str] = {}
-    with StoreWriter(out, "imported", force=force) as writer:
+    with StoreWriter(out, "imported", force=force, inputs=[b.path for b in bags]) as writer:
         sink = _Sink(writer, cfg)
         for bag in bags:
             with _open(bag, stager) as reader:
                 streams = _streams(reader, bag, cfg, vectors)
                 topics.update({r: s.topic for r, s in streams.items()})
-                sink.begin(reader, bag)
+                sink.begin(reader, bag, sum(c.msgcount for c in streams["image"].conns))
                 report = _read_episode(reader, bag, streams, cfg, vectors, sink, bar)
+                report.nonfinite = sink.finite.report()
             writer.end_episode()
             if bag.note:
                 report.warnings.insert(0, bag.note)

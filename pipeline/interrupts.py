@@ -1,0 +1,93 @@
+"""Ctrl-C, SIGTERM and SIGHUP: one way to stop, and it is never lost.
+
+A signal handler raises `Interrupted` (a `KeyboardInterrupt`) at whatever bytecode the main
+thread runs next. When that happens inside a `__del__`, a generator's finaliser or a weakref
+callback, Python prints "Exception ignored in ..." with a traceback and carries on, so an
+import could print a traceback and still finish with exit 0. The signal is therefore also
+recorded: `check()`, which the store writer calls on every append and before it commits,
+raises it again, so a swallowed interrupt still stops the work before anything is committed,
+and the command exits 128 + the signal's number. `deferred()` holds signals back across a
+few lines that must not be cut in half (the rename that puts a store in place).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import threading
+from collections.abc import Iterator
+from types import FrameType
+
+SIGNALS = tuple(s for s in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", None)) if s)
+
+
+class Interrupted(KeyboardInterrupt):
+    """The process was asked to stop by `signum` (SIGINT for Ctrl-C, SIGTERM, SIGHUP)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+    @property
+    def name(self) -> str:
+        return signal.Signals(self.signum).name
+
+    @property
+    def exit_status(self) -> int:
+        return 128 + self.signum
+
+
+_state: dict[str, int | None] = {"pending": None, "defer": 0, "raised": 0}
+
+
+def pending() -> int | None:
+    """The signal received since `handle_signals()` began, if any."""
+    return _state["pending"]
+
+
+def check() -> None:
+    """Raise `Interrupted` if a signal was received (even if its first raise was swallowed)."""
+    signum = _state["pending"]
+    if signum is not None and not _state["defer"]:
+        raise Interrupted(signum)
+
+
+def _handler(signum: int, frame: FrameType | None) -> None:
+    first = _state["pending"] is None
+    _state["pending"] = signum if first else _state["pending"]
+    if _state["defer"]:
+        return  # raised when the deferred section ends
+    if first or not _state["raised"]:
+        _state["raised"] = 1
+        raise Interrupted(signum)
+    # A second signal while cleaning up after the first: let the clean-up finish.
+
+
+@contextlib.contextmanager
+def deferred() -> Iterator[None]:
+    """Hold signals back for the duration; one received meanwhile is raised at the end."""
+    _state["defer"] = (_state["defer"] or 0) + 1
+    try:
+        yield
+    finally:
+        _state["defer"] = (_state["defer"] or 1) - 1
+        check()
+
+
+@contextlib.contextmanager
+def handle_signals() -> Iterator[None]:
+    """Turn SIGINT, SIGTERM and SIGHUP into `Interrupted` for the duration (main thread only;
+    elsewhere a no-op). The previous handlers are restored afterwards."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {s: signal.getsignal(s) for s in SIGNALS}
+    _state.update(pending=None, defer=0, raised=0)
+    for s in SIGNALS:
+        signal.signal(s, _handler)
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+        _state.update(pending=None, defer=0, raised=0)

@@ -1,0 +1,403 @@
+"""The output rules: what may be written where, by one writer at a time, leaving nothing behind.
+
+Every command that writes (the importers, the derived stages through `StoreWriter`, the sample
+writers) claims its output here, so the rules live once:
+
+- An output that is, contains or lies inside one of the command's inputs is refused, with or
+  without `--force`: replacing it would destroy the input.
+- Nothing there (or an empty folder): write. Anything else needs `--force`, and `--force`
+  replaces only what this project wrote (a store whose root attributes say `s2-pipeline`, or
+  what the sample writer's `owned` test recognises); anything else is refused with a message
+  saying what is there. A symbolic link is replaced as a link: its target is never touched.
+- One writer per output: a lock file beside it (`.<name>.lock`, an advisory `flock`, released
+  by the kernel when its holder dies, even by kill -9) says who holds it (pid, host, since
+  when, command); a second writer is refused with that. Holding the lock is what proves that
+  partial folders of the output (`.<name>.partial-*`) belong to writers that are gone, so
+  only then are they removed.
+- The work goes into a partial sibling; `commit` re-checks the output, then swaps the partial
+  in with one atomic rename (Linux `renameat2`: `RENAME_EXCHANGE` / `RENAME_NOREPLACE`; two
+  renames elsewhere) and removes what was replaced, so no `.old-*` stays behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import ctypes.util
+import datetime
+import errno
+import fcntl
+import json
+import logging
+import os
+import shutil
+import socket
+import sys
+import uuid
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from types import TracebackType
+from typing import IO
+
+from pipeline import interrupts
+from pipeline.errors import StoreError, os_error_message
+
+log = logging.getLogger(__name__)
+
+PRODUCER = "s2-pipeline"
+PARTIAL = ".partial-"
+Owned = Callable[[Path], bool]  # "did this project write what is at this path?"
+
+
+# ---------------------------------------------------------------------------------------------
+# What is there
+
+
+def is_store(path: Path) -> bool:
+    """A zarr store this project wrote: zarr.json whose attributes name the producer."""
+    try:
+        meta = json.loads((path / "zarr.json").read_bytes())
+        producer = meta["attributes"]["producer"]
+        return isinstance(producer, dict) and producer.get("name") == PRODUCER
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+
+
+def describe(path: Path) -> str:
+    """What is at `path`, in a few words, for messages."""
+    if path.is_symlink():
+        target = os.readlink(path)
+        return f"a symbolic link to {target}" + ("" if path.exists() else " (dangling)")
+    if path.is_dir():
+        try:
+            names = sorted(p.name + ("/" if p.is_dir() else "") for p in path.iterdir())
+        except OSError as exc:
+            return f"a folder that cannot be listed ({os_error_message(exc, path)})"
+        if not names:
+            return "an empty folder"
+        if (path / "zarr.json").is_file():
+            return "a zarr store not written by s2-pipeline (or with damaged attributes)"
+        more = f" and {len(names) - 3} more" if len(names) > 3 else ""
+        return f"a folder holding {', '.join(names[:3])}{more}"
+    if path.is_file():
+        return f"a file of {path.stat().st_size} bytes"
+    return "something that is neither a file nor a folder"
+
+
+def _empty_dir(path: Path) -> bool:
+    try:
+        return path.is_dir() and not path.is_symlink() and not any(path.iterdir())
+    except OSError:
+        return False
+
+
+def _not_replaceable(path: Path, owned: Owned) -> str | None:
+    """Why `--force` may not replace what is at `path` (None: it may)."""
+    if not os.path.lexists(path) or _empty_dir(path):
+        return None
+    if path.is_symlink():
+        if not path.exists() or owned(path):  # a dangling link or a link to ours: the link goes
+            return None
+        return f"it is {describe(path)}, which s2-pipeline did not write"
+    if owned(path):
+        return None
+    return f"it is {describe(path)}, not something s2-pipeline wrote"
+
+
+def _resolved(path: Path) -> Path:
+    return Path(os.path.realpath(path))
+
+
+def check_inputs(out: Path, inputs: Sequence[Path]) -> None:
+    """Refuse an output that is, contains or lies inside an input (whatever --force says)."""
+    target = _resolved(out.parent) / out.name
+    link = _resolved(out) if out.is_symlink() else None
+    for given in inputs:
+        src = _resolved(Path(given))
+        for where in filter(None, (target, link)):
+            if where == src or (where.exists() and src.exists() and os.path.samefile(where, src)):
+                raise StoreError(f"{out}: is the input {given}; write the output elsewhere")
+            if src in where.parents:
+                raise StoreError(
+                    f"{out}: lies inside the input {given}; write the output elsewhere"
+                )
+            if where in src.parents:
+                raise StoreError(
+                    f"{out}: contains the input {given}, which replacing it would delete; "
+                    "write the output elsewhere"
+                )
+
+
+def check_output(
+    out: str | Path,
+    *,
+    inputs: Sequence[str | Path] = (),
+    force: bool = False,
+    owned: Owned = is_store,
+    what: str = "store",
+) -> None:
+    """Every rule that can be checked without writing: inputs, existence, --force, the folder.
+
+    Importers call it before their (slow) checks of the input; `claim_output` calls it again
+    under the lock, and `OutputClaim.commit` once more before the rename.
+    """
+    out = Path(out)
+    check_inputs(out, [Path(p) for p in inputs])
+    if os.path.lexists(out) and not _empty_dir(out):
+        if not force:
+            raise StoreError(f"{out}: already exists; pass --force to replace it")
+        why = _not_replaceable(out, owned)
+        if why:
+            raise StoreError(
+                f"{out}: --force replaces only a {what} written by s2-pipeline, and {why}; "
+                "remove it yourself or choose another output"
+            )
+    parent = out.parent
+    if not parent.is_dir():
+        what_is = "does not exist" if not os.path.lexists(parent) else "is not a folder"
+        raise StoreError(f"{parent}: the output folder {what_is}; create it first")
+
+
+# ---------------------------------------------------------------------------------------------
+# One writer per output
+
+
+def lock_path(out: Path) -> Path:
+    return out.parent / f".{out.name}.lock"
+
+
+def _holder(text: str) -> str:
+    try:
+        info = json.loads(text)
+        return (
+            f"pid {info['pid']} on host {info['host']}, since {info['since']}"
+            f" ({info.get('command', '?')})"
+        )
+    except (ValueError, KeyError, TypeError):
+        return "a process that has not said who it is yet"
+
+
+class OutputLock:
+    """An exclusive advisory lock on one output, held while its writer runs."""
+
+    def __init__(self, out: Path) -> None:
+        self.out = out
+        self.path = lock_path(out)
+        self.file: IO[str] | None = None
+
+    def acquire(self) -> None:
+        while True:
+            try:
+                f = open(self.path, "a+")  # noqa: SIM115 - held open as the lock itself
+            except OSError as exc:
+                raise StoreError(
+                    f"{self.out}: cannot create its lock file ({os_error_message(exc, self.path)})"
+                ) from None
+            try:
+                fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as exc:
+                f.seek(0)
+                holder = _holder(f.read())
+                f.close()
+                if exc.errno not in (errno.EAGAIN, errno.EACCES):
+                    raise StoreError(
+                        f"{self.out}: cannot lock it ({os_error_message(exc, self.path)})"
+                    ) from None
+                raise StoreError(
+                    f"{self.out}: another s2 process is writing it ({holder}); wait for it to "
+                    f"finish, or stop it (if that process is gone, remove {self.path})"
+                ) from None
+            # The previous holder may have removed the file between our open and our lock.
+            try:
+                same = os.stat(self.path).st_ino == os.fstat(f.fileno()).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            f.close()
+        self.file = f
+        info = {
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "since": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
+            "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])[:200],
+        }
+        with contextlib.suppress(OSError):  # a full disk: the lock holds without the note
+            f.seek(0)
+            f.truncate()
+            f.write(json.dumps(info))
+            f.flush()
+
+    def release(self) -> None:
+        if self.file is None:
+            return
+        with contextlib.suppress(OSError):
+            os.unlink(self.path)  # while still locked, so no one locks a file about to go
+        self.file.close()
+        self.file = None
+
+
+# ---------------------------------------------------------------------------------------------
+# Renames
+
+
+def _renameat2() -> Callable[[Path, Path, int], None] | None:
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name, use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError, TypeError):
+        return None
+    at_fdcwd = -100
+
+    def call(src: Path, dst: Path, flags: int) -> None:
+        if fn(at_fdcwd, os.fsencode(src), at_fdcwd, os.fsencode(dst), flags) != 0:
+            code = ctypes.get_errno()
+            raise OSError(code, os.strerror(code), str(dst))
+
+    return call
+
+
+_RENAMEAT2 = _renameat2() if sys.platform.startswith("linux") else None
+RENAME_NOREPLACE, RENAME_EXCHANGE = 1, 2
+_UNSUPPORTED = (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP)
+
+
+def remove(path: Path) -> None:
+    """Remove a file, a link (never its target) or a folder; say so if it cannot be done."""
+    try:
+        if path.is_symlink() or not path.is_dir():
+            path.unlink(missing_ok=True)
+        else:
+            shutil.rmtree(path)
+    except OSError as exc:
+        log.warning("could not remove %s: %s", path, os_error_message(exc, path))
+
+
+def _place(tmp: Path, out: Path) -> Path | None:
+    """Put `tmp` at `out` atomically; return where the replaced thing now is (None: nothing)."""
+    if _RENAMEAT2 is not None:
+        try:
+            if os.path.lexists(out):
+                _RENAMEAT2(tmp, out, RENAME_EXCHANGE)
+                return tmp  # the old output now sits at the partial's name
+            _RENAMEAT2(tmp, out, RENAME_NOREPLACE)
+            return None
+        except OSError as exc:
+            if exc.errno == errno.EEXIST:
+                raise StoreError(
+                    f"{out}: appeared while the output was being written; not replacing it"
+                ) from None
+            if exc.errno not in _UNSUPPORTED:
+                raise
+    old = None
+    if os.path.lexists(out):
+        old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
+        os.rename(out, old)
+    os.rename(tmp, out)
+    return old
+
+
+def _swap_back(old: Path, out: Path, tmp: Path) -> None:
+    """Undo `_place`: what was at `out` goes back there, the new output back to `tmp`."""
+    if old == tmp and _RENAMEAT2 is not None:
+        _RENAMEAT2(tmp, out, RENAME_EXCHANGE)
+        return
+    os.rename(out, tmp)
+    os.rename(old, out)
+
+
+# ---------------------------------------------------------------------------------------------
+# The claim
+
+
+class OutputClaim:
+    """An output being written: checked, locked, with a partial sibling to write into.
+
+    Use as a context manager: on the way out, without `commit`, the partial is removed (on an
+    error, Ctrl-C, SIGTERM, SIGHUP) and the lock released. `commit` puts the partial in place.
+    """
+
+    def __init__(
+        self,
+        out: str | Path,
+        *,
+        inputs: Sequence[str | Path] = (),
+        force: bool = False,
+        owned: Owned = is_store,
+        what: str = "store",
+    ) -> None:
+        self.out = Path(out)
+        self.inputs = [Path(p) for p in inputs]
+        self.force, self.owned, self.what = force, owned, what
+        check_output(self.out, inputs=self.inputs, force=force, owned=owned, what=what)
+        self.lock = OutputLock(self.out)
+        self.lock.acquire()
+        try:
+            # Checked again under the lock: the first check may have raced another writer.
+            check_output(self.out, inputs=self.inputs, force=force, owned=owned, what=what)
+            self._remove_stale()
+        except BaseException:
+            self.lock.release()
+            raise
+        self.tmp = self.out.parent / f".{self.out.name}{PARTIAL}{uuid.uuid4().hex[:8]}"
+        self.committed = False
+
+    def _remove_stale(self) -> None:
+        """Partial and replaced outputs left by killed writers: ours to remove, as we hold the
+        lock, so their writers are gone."""
+        for pattern in (PARTIAL, ".old-"):
+            for stale in self.out.parent.glob(f".{self.out.name}{pattern}*"):
+                log.info("removing %s, left by a writer that was killed", stale)
+                remove(stale)
+
+    def commit(self) -> Path:
+        """Re-check the output and put the partial in its place, atomically."""
+        interrupts.check()
+        check_output(
+            self.out, inputs=self.inputs, force=self.force, owned=self.owned, what=self.what
+        )
+        with interrupts.deferred():
+            old = _place(self.tmp, self.out)
+            if old is not None and _not_replaceable(old, self.owned):
+                # Something else took the output's place after the check: give it back.
+                _swap_back(old, self.out, self.tmp)
+                raise StoreError(
+                    f"{self.out}: was replaced by {describe(self.out)} while the output was "
+                    "being written; not replacing it"
+                )
+            self.committed = True
+            if old is not None:
+                remove(old)
+        return self.out
+
+    def abort(self) -> None:
+        if not self.committed and os.path.lexists(self.tmp):
+            remove(self.tmp)
+
+    def close(self) -> None:
+        self.abort()
+        self.lock.release()
+
+    def __enter__(self) -> OutputClaim:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+def claim_output(
+    out: str | Path,
+    *,
+    inputs: Sequence[str | Path] = (),
+    force: bool = False,
+    owned: Owned = is_store,
+    what: str = "store",
+) -> OutputClaim:
+    """Check and lock `out` for writing; see `OutputClaim`."""
+    return OutputClaim(out, inputs=inputs, force=force, owned=owned, what=what)
