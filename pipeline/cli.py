@@ -11,16 +11,15 @@ import argparse
 import json
 import logging
 import sys
-import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from pipeline import __version__
-from pipeline.errors import S2Error
+from pipeline import __version__, interrupts
 
+FORCE_HELP = "replace OUT if it is a store s2-pipeline wrote (anything else is refused)"
 ATTR_WIDTH = 160  # inspect's text output cuts long attribute values to this many characters
 Groups = dict[str, Any]  # "top" -> top-level subparsers, "import"/"sample" -> their subparsers
 
@@ -48,7 +47,14 @@ def _register_core(groups: Groups) -> None:
         help="obs key of a low-dim observation (repeatable; default: every other obs key)",
     )
     p.add_argument("--filter-key", metavar="K", help="import only the demos of mask/K")
-    p.add_argument("--force", action="store_true", help="replace OUT if it exists")
+    p.add_argument(
+        "--on-nonfinite",
+        choices=["fail", "keep"],
+        default="fail",
+        help="NaN or inf in actions or observations: refuse (default), or store them "
+        "(the report counts them)",
+    )
+    p.add_argument("--force", action="store_true", help=FORCE_HELP)
     p.set_defaults(func=_cmd_import_hdf5)
 
     p = groups["top"].add_parser(
@@ -59,6 +65,11 @@ def _register_core(groups: Groups) -> None:
     )
     p.add_argument("store", type=Path)
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    p.add_argument(
+        "--verify",
+        action="store_true",
+        help="also read every chunk of every array, to find damaged data",
+    )
     p.set_defaults(func=_cmd_inspect)
 
     p = groups["sample"].add_parser(
@@ -76,7 +87,9 @@ def _register_core(groups: Groups) -> None:
         "--frames", type=int, default=None, help="steps per demo (default: drawn between 40 and 60)"
     )
     p.add_argument("--compress", action="store_true", help="gzip the obs datasets")
-    p.add_argument("--force", action="store_true", help="replace OUT if it exists")
+    p.add_argument(
+        "--force", action="store_true", help="replace OUT if it is a sample this command wrote"
+    )
     p.set_defaults(func=_cmd_sample_hdf5)
 
 
@@ -89,6 +102,7 @@ def _cmd_import_hdf5(args: argparse.Namespace) -> int:
         cameras=args.camera,
         lowdim=args.lowdim,
         filter_key=args.filter_key,
+        on_nonfinite=args.on_nonfinite,
         force=args.force,
         progress=True,
     )
@@ -142,7 +156,11 @@ def describe(path: Path) -> dict[str, Any]:
 
 
 def _cmd_inspect(args: argparse.Namespace) -> int:
+    from pipeline.store import Store
+
     info = describe(args.store)
+    if args.verify:
+        info["verified_bytes"] = Store(args.store).verify()
     if args.json:
         print(json.dumps(info, indent=2))
         return 0
@@ -161,6 +179,8 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
             f"  {name:<{width}}  {tuple(a['shape'])!s:<22} {a['dtype']:<8} "
             f"chunks {tuple(a['chunks'])}{shards}"
         )
+    if "verified_bytes" in info:
+        print(f"  verified: every chunk reads ({info['verified_bytes']} bytes)")
     print("  attributes (--json for all of them):")
     for key, value in info["attributes"].items():
         text = json.dumps(value)
@@ -208,21 +228,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s: %(message)s")
-    try:
-        return int(args.func(args) or 0)
-    except S2Error as exc:
-        if args.debug:
-            traceback.print_exc()
-        print(f"s2: error: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:  # e.g. an output folder without write permission
-        if args.debug:
-            traceback.print_exc()
-        print(f"s2: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("s2: interrupted", file=sys.stderr)
-        return 130
+    return interrupts.run_command(lambda: int(args.func(args) or 0), "s2", debug=args.debug)
 
 
 if __name__ == "__main__":

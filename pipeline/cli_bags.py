@@ -11,7 +11,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from pipeline.config import BagSourceConfig
+from pipeline.config import BagSourceConfig, flag, parse_section
 from pipeline.errors import SourceError
 
 Groups = dict[str, Any]
@@ -95,7 +95,24 @@ def register(groups: Groups) -> None:
     p.add_argument(
         "--on-bad-stamp", choices=["log", "fail"], default="log", help="an invalid header stamp"
     )
-    p.add_argument("--force", action="store_true", help="replace OUT if it exists")
+    p.add_argument(
+        "--on-nonfinite",
+        choices=["fail", "keep"],
+        default="fail",
+        help="NaN or inf in a state or action: refuse (default), or store (counted in the report)",
+    )
+    p.add_argument(
+        "--on-lost-messages",
+        choices=["fail", "import"],
+        default="fail",
+        help="a bag whose index declares more messages than can be read: refuse (default), or "
+        "import what can be read (the report counts what was lost)",
+    )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace OUT if it is a store s2-pipeline wrote (anything else is refused)",
+    )
     p.set_defaults(func=_cmd_import)
 
     bags = groups["top"].add_parser(
@@ -140,25 +157,34 @@ def register(groups: Groups) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> BagSourceConfig:
-    """The BagSourceConfig the options describe (`path` names the first input, for the record)."""
+    """The BagSourceConfig the options describe (`path` names the first input, for the record),
+    validated exactly as a `kind: bags` source of params.yaml: one set of ranges and defaults."""
     joints = [j.strip() for j in args.joint_names.split(",")] if args.joint_names else None
-    return BagSourceConfig(
-        kind="bags",
-        path=str(args.paths[0]),
-        fps=args.fps,
-        image_topic=args.image_topic,
-        state_topic=args.state_topic,
-        action_topic=args.action_topic,
-        image_key=args.image_key,
-        state_field=args.state_field,
-        action_field=args.action_field,
-        joint_names=joints,
-        size=args.size,
-        clock=args.clock,
-        tolerance=args.tolerance,
-        on_gap=args.on_gap,
-        on_bad_stamp=args.on_bad_stamp,
-    )
+    section = {
+        "kind": "bags",
+        "path": str(args.paths[0]),
+        "joint_names": joints,
+        **{
+            key: getattr(args, key)
+            for key in (
+                "fps",
+                "image_topic",
+                "state_topic",
+                "action_topic",
+                "image_key",
+                "state_field",
+                "action_field",
+                "size",
+                "clock",
+                "tolerance",
+                "on_gap",
+                "on_bad_stamp",
+                "on_nonfinite",
+                "on_lost_messages",
+            )
+        },
+    }
+    return parse_section(BagSourceConfig, section, "s2 import bags", label=flag)
 
 
 def _cmd_import(args: argparse.Namespace) -> int:
@@ -188,6 +214,12 @@ def _cmd_info(args: argparse.Namespace) -> int:
     broken = [i["name"] for i in infos if i["duration_s"] is None]
     if broken:
         raise SourceError(f"cannot read {', '.join(broken)} (see the notes above)")
+    damaged = [i["name"] for i in infos if i.get("lost")]
+    if damaged:
+        raise SourceError(
+            f"{', '.join(damaged)}: the index declares messages that cannot be read (see the "
+            "notes above); `s2 import bags` refuses such bags unless --on-lost-messages import"
+        )
     return 0
 
 

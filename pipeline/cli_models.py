@@ -15,8 +15,17 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.config import DepthConfig, ModelsConfig, Params, SegmentConfig, load_params
-from pipeline.errors import ConfigError, SourceError, StoreError
+from pipeline.config import (
+    DepthConfig,
+    ModelsConfig,
+    Params,
+    SegmentConfig,
+    flag,
+    load_params,
+    parse_section,
+    to_dict,
+)
+from pipeline.errors import ConfigError, SourceError, StoreError, os_error_message
 
 Groups = dict[str, Any]
 
@@ -94,14 +103,18 @@ def _params_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--params",
         type=Path,
-        default=Path("params.yaml"),
-        help="params file whose models/segment/depth sections to use, if it exists "
-        "(default params.yaml)",
+        default=None,
+        help="params file whose models/segment/depth sections to use (default: params.yaml "
+        "if it exists, else the defaults)",
     )
 
 
-def _params(path: Path) -> Params:
-    return load_params(path) if path.is_file() else Params()
+def _params(path: Path | None) -> Params:
+    """The given params file (which must exist), else ./params.yaml if there is one."""
+    if path is None:
+        default = Path("params.yaml")
+        return load_params(default) if default.is_file() else Params()
+    return load_params(path)
 
 
 def _models(args: argparse.Namespace, params: Params) -> ModelsConfig:
@@ -146,10 +159,10 @@ def read_image(path: Path) -> np.ndarray:
     try:
         with Image.open(path) as im:
             return np.asarray(im.convert("RGB"))
-    except FileNotFoundError:
-        raise SourceError(f"{path}: no such file") from None
-    except (UnidentifiedImageError, OSError) as exc:
-        raise SourceError(f"{path}: not a readable image ({exc})") from None
+    except UnidentifiedImageError:
+        raise SourceError(f"{path}: not an image (PNG, JPEG, ...) that can be read") from None
+    except OSError as exc:
+        raise SourceError(f"cannot read the image: {os_error_message(exc, path)}") from None
 
 
 def read_store_frames(
@@ -159,25 +172,41 @@ def read_store_frames(
     from pipeline.store import Store
 
     store = Store(path)
-    cams = [
-        k
-        for k in store.data_keys()
-        if (a := store.array(k)).ndim == 4 and a.shape[-1] == 3 and a.dtype == np.uint8
-    ]
+    cams = store.cameras()
     if camera is None:
         if not cams:
             raise StoreError(f"{path}: has no (T,H,W,3) uint8 camera array")
         camera = cams[0]
     elif camera not in cams:
         raise StoreError(f"{path}: no camera array {camera!r}; it has {', '.join(cams) or 'none'}")
-    arr = store.array(camera)
-    n = arr.shape[0]
+    n = store.n_frames
+    if n == 0:
+        raise StoreError(f"{path}: has no frames to look at")
     if frames is None:
         frames = sorted({int(i) for i in np.linspace(0, n - 1, min(4, n))})
     bad = [i for i in frames if not 0 <= i < n]
     if bad:
         raise ConfigError(f"--frames {bad[0]} is out of range: {path}:{camera} has {n} frames")
-    return np.stack([np.asarray(arr[i]) for i in frames]), frames, camera
+    return store.frames(camera, frames), frames, camera
+
+
+def check_picture_path(out: Path, source: Path) -> None:
+    """Before any model runs: a folder to write into, a format PIL writes, not the input."""
+    from PIL import Image
+
+    from pipeline.outputs import check_inputs
+
+    check_inputs(out, [source])
+    if out.is_dir():
+        raise ConfigError(f"--out {out}: is a folder; give a file name such as {out / 'look.png'}")
+    if not out.parent.is_dir():
+        raise ConfigError(f"--out {out}: folder {out.parent} does not exist")
+    fmt = Image.registered_extensions().get(out.suffix.lower())
+    if fmt is None or fmt not in Image.SAVE:
+        raise ConfigError(
+            f"--out {out}: {out.suffix or 'no extension'} is not a picture format that can be "
+            "written; use .png or .jpg"
+        )
 
 
 def _cmd_features(args: argparse.Namespace) -> int:
@@ -185,17 +214,17 @@ def _cmd_features(args: argparse.Namespace) -> int:
 
     _quiet_transformers()
     params = _params(args.params)
-    segment: SegmentConfig = params.segment
-    depth: DepthConfig = params.depth
-    overrides: dict[str, Any] = {}
-    if args.box_threshold is not None:
-        overrides["box_threshold"] = args.box_threshold
-    if args.text_threshold is not None:
-        overrides["text_threshold"] = args.text_threshold
-    if args.device is not None:
-        overrides["device"] = args.device
-        depth = dataclasses.replace(depth, device=args.device)
-    segment = dataclasses.replace(segment, **overrides)
+    check_picture_path(args.out, args.input)
+    flags = {"box_threshold": args.box_threshold, "text_threshold": args.text_threshold}
+    given = {k: v for k, v in [*flags.items(), ("device", args.device)] if v is not None}
+    # The same validation as params.yaml's segment/depth sections: one set of ranges.
+    segment = parse_section(
+        SegmentConfig, {**to_dict(params.segment), **given}, "s2 features", label=flag
+    )
+    device = {"device": args.device} if args.device is not None else {}
+    depth = parse_section(
+        DepthConfig, {**to_dict(params.depth), **device}, "s2 features", label=flag
+    )
     if (args.input / "zarr.json").is_file():
         frames, index, camera = read_store_frames(args.input, args.camera, args.frames)
         names = [f"{camera}[{i}]" for i in index]
@@ -207,12 +236,18 @@ def _cmd_features(args: argparse.Namespace) -> int:
     smoke = encoder.smoke()
     if smoke:
         print(SMOKE_WARNING, file=sys.stderr)
-    result = encoder.masks(frames, args.prompt)
-    z_d = encoder.depth(frames)
+    try:
+        result = encoder.masks(frames, args.prompt)
+        z_d = encoder.depth(frames)
+    except SourceError as exc:  # frames the models cannot take: say where they came from
+        raise SourceError(f"{args.input}: {exc}") from exc
     picture = render(frames, result.mask, z_d, result, smoke=smoke)
-    if not args.out.parent.is_dir():
-        raise ConfigError(f"--out {args.out}: folder {args.out.parent} does not exist")
-    picture.save(args.out)
+    tmp = args.out.with_name(f".{args.out.name}.partial{args.out.suffix}")
+    try:
+        picture.save(tmp)
+        tmp.replace(args.out)
+    finally:
+        tmp.unlink(missing_ok=True)
     for i, name in enumerate(names):
         det = result.detections(i)
         found = ", ".join(

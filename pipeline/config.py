@@ -9,27 +9,37 @@ reads only its own section.
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 import types
 import typing
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, TypeVar, Union
 
-import yaml
-
-from pipeline.errors import ConfigError
+from pipeline.errors import ConfigError, os_error_message
+from pipeline.params_yaml import load_yaml
 
 T = TypeVar("T")
 NAME_RE = re.compile(r"[a-z0-9][a-z0-9_-]*")
+
+
+def _cut(text: str, width: int = 60) -> str:
+    return text if len(text) <= width else text[: width - 3] + "..."
+
+
+def _short(value: Any) -> str:
+    """A value quoted in a message, cut short (a value can be pages long)."""
+    return _cut(repr(value))
 
 
 def check_name(name: str, what: str) -> str:
     """Names become paths (data/imported/<name>.zarr): keep them to a safe alphabet."""
     if not isinstance(name, str) or not NAME_RE.fullmatch(name):
         raise ConfigError(
-            f"{what} name {name!r} is not allowed: use lower-case letters, digits, '_' and '-', "
-            "starting with a letter or digit"
+            f"{what} name {_short(name)} is not allowed: use lower-case letters, digits, '_' "
+            "and '-', starting with a letter or digit"
         )
     return name
 
@@ -37,7 +47,7 @@ def check_name(name: str, what: str) -> str:
 def check_prompt(prompt: Any, where: str) -> str:
     """A prompt names classes separated by '.': `"rice. bowl."`; at least one class."""
     if not isinstance(prompt, str) or not [p for p in prompt.split(".") if p.strip()]:
-        raise ConfigError(f"{where} is {prompt!r}; it must name a class, e.g. 'rice. bowl.'")
+        raise ConfigError(f"{where} is {_short(prompt)}; it must name a class, e.g. 'rice. bowl.'")
     return prompt
 
 
@@ -100,7 +110,7 @@ class BagSourceConfig:
     size: str | None = None  # output image size "HxW"; None: as recorded
     clock: Literal["header", "log"] = "header"  # align on header stamps or on log time
     tolerance: float = field(
-        default=0.5, metadata={"range": (0.0, None)}
+        default=0.5, metadata={"range": (0.0, 1e6)}
     )  # seconds a stream may be stale at a grid time
     on_gap: Literal["drop", "fail"] = "drop"
     on_bad_stamp: Literal["log", "fail"] = "log"  # invalid header stamps: use log time, or fail
@@ -283,17 +293,17 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
     if origin is Literal:
         if value not in args:
             allowed = ", ".join(repr(a) for a in args)
-            raise ConfigError(f"{where} is {value!r}; allowed: {allowed}")
+            raise ConfigError(f"{where} is {_short(value)}; allowed: {allowed}")
         return value
     if origin is list:
         if not isinstance(value, list):
-            raise ConfigError(f"{where} must be a list, got {value!r}")
+            raise ConfigError(f"{where} must be a list, got {_short(value)}")
         return [_convert(args[0], v, f"{where}[{i}]") for i, v in enumerate(value)]
     if origin is dict:
         if value is None:
             return {}
         if not isinstance(value, dict):
-            raise ConfigError(f"{where} must be a mapping, got {value!r}")
+            raise ConfigError(f"{where} must be a mapping, got {_short(value)}")
         return {
             check_name(k, where): _convert(args[1], v, f"{where}.{k}") for k, v in value.items()
         }
@@ -301,11 +311,11 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
         return _build(tp, value, where)
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where} must be a number, got {value!r}")
+            raise ConfigError(f"{where} must be a number, got {_short(value)}")
         return float(value)
     if tp is int or tp is bool or tp is str:
         if type(value) is not tp:
-            raise ConfigError(f"{where} must be {_type_name(tp)}, got {value!r}")
+            raise ConfigError(f"{where} must be {_type_name(tp)}, got {_short(value)}")
         return value
     raise TypeError(f"unsupported annotation {tp!r} at {where}")  # a bug here, not user input
 
@@ -324,14 +334,17 @@ def _convert_tagged(options: list[Any], value: Any, where: str) -> Any:
     raise ConfigError(f"{where}.kind is {value['kind']!r}; allowed: {allowed}")
 
 
-def _build(cls: Any, value: Any, where: str) -> Any:
+Label = Callable[[str], str]
+
+
+def _build(cls: Any, value: Any, where: str, label: Label | None = None) -> Any:
     if value is None:
         value = {}
     if not isinstance(value, dict):
-        raise ConfigError(f"{where} must be a mapping, got {value!r}")
+        raise ConfigError(f"{where} must be a mapping, got {_short(value)}")
     hints = _hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(str(k) for k in set(value) - set(fields))
+    unknown = sorted(_cut(str(k)) for k in set(value) - set(fields))
     if unknown:
         known = ", ".join(fields)
         raise ConfigError(
@@ -339,7 +352,7 @@ def _build(cls: Any, value: Any, where: str) -> Any:
         )
     kwargs = {}
     for name, f in fields.items():
-        path = f"{where}.{name}" if where else name
+        path = f"{where}.{name}" if where else label(name) if label else name
         if name in value:
             kwargs[name] = _convert(hints[name], value[name], path)
             _check_range(f, kwargs[name], path)
@@ -353,16 +366,24 @@ def _check_range(f: dataclasses.Field[Any], value: Any, path: str) -> None:
     low, high = f.metadata.get("range", (None, None))
     if value is None:
         return
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(f"{path} is {value!r}; it must be a finite number")
     if (low is not None and value < low) or (high is not None and value > high):
         span = f"at least {low}" if high is None else f"between {low} and {high}"
-        raise ConfigError(f"{path} is {value!r}; it must be {span}")
+        raise ConfigError(f"{path} is {_short(value)}; it must be {span}")
 
 
-def parse_section(cls: type[T], data: Any, origin: str) -> T:
+def flag(name: str) -> str:
+    """How a config key is spelt on the command line: `box_threshold` -> `--box-threshold`."""
+    return "--" + name.replace("_", "-")
+
+
+def parse_section(cls: type[T], data: Any, origin: str, *, label: Label | None = None) -> T:
     """Validate one section (a source, `segment`, ...) given as a mapping, e.g. built from
-    command-line options, with the same checks, ranges and defaults as params.yaml's."""
+    command-line options, with the same checks, ranges and defaults as params.yaml's.
+    `label` names a key in messages (`flag`: as the command-line option that set it)."""
     try:
-        section: T = _build(cls, data, "")
+        section: T = _build(cls, data, "", label)
     except ConfigError as exc:
         raise ConfigError(f"{origin}: {exc}") from None
     return section
@@ -398,17 +419,15 @@ def parse_params(data: Any, origin: str = "params.yaml") -> Params:
 def load_params(path: str | Path = "params.yaml") -> Params:
     """Read and validate params.yaml."""
     path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"{path}: is a folder; give the params file, e.g. {path / 'params.yaml'}")
     try:
-        text = path.read_text()
+        data = path.read_bytes()
     except FileNotFoundError:
         raise ConfigError(f"{path}: not found; run from the repository root") from None
     except OSError as exc:
-        raise ConfigError(f"{path}: cannot be read ({exc.strerror or exc})") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML: {exc}".replace("\n", " ")) from None
-    return parse_params(data, str(path))
+        raise ConfigError(f"cannot read the params file: {os_error_message(exc, path)}") from None
+    return parse_params(load_yaml(path, data), str(path))
 
 
 def to_dict(obj: Any) -> Any:

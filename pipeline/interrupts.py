@@ -8,15 +8,20 @@ recorded: `check()`, which the store writer calls on every append and before it 
 raises it again, so a swallowed interrupt still stops the work before anything is committed,
 and the command exits 128 + the signal's number. `deferred()` holds signals back across a
 few lines that must not be cut in half (the rename that puts a store in place).
+`run_command` is the shell of every command (`s2` and the DVC stage scripts alike).
 """
 
 from __future__ import annotations
 
 import contextlib
 import signal
+import sys
 import threading
-from collections.abc import Iterator
+import traceback
+from collections.abc import Callable, Iterator
 from types import FrameType
+
+from pipeline.errors import S2Error, os_error_message
 
 SIGNALS = tuple(s for s in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", None)) if s)
 
@@ -91,3 +96,30 @@ def handle_signals() -> Iterator[None]:
         for s, h in previous.items():
             signal.signal(s, h)
         _state.update(pending=None, defer=0, raised=0)
+
+
+def run_command(run: Callable[[], int], label: str, *, debug: bool) -> int:
+    """Run a command: a user-caused error is one line on stderr and exit status 2; Ctrl-C,
+    SIGTERM and SIGHUP stop it cleanly (its partial output removed) with status 128 + the
+    signal's number, even when Python swallowed the first raise inside a finaliser."""
+    with handle_signals():
+        try:
+            status = run()
+            check()
+            return status
+        except S2Error as exc:
+            return _fail(label, str(exc), debug)
+        except OSError as exc:  # e.g. an output folder without write permission
+            return _fail(label, os_error_message(exc), debug)
+        except KeyboardInterrupt as exc:
+            signum = exc.signum if isinstance(exc, Interrupted) else signal.SIGINT
+            name = signal.Signals(signum).name
+            print(f"{label}: interrupted ({name}); no partial output is left", file=sys.stderr)
+            return 128 + signum
+
+
+def _fail(label: str, message: str, debug: bool) -> int:
+    if debug:
+        traceback.print_exc()
+    print(f"{label}: error: {message}", file=sys.stderr)
+    return 2

@@ -4,22 +4,21 @@ A stage is `python stages/<stage>.py NAME --<input> STORE ... --out STORE`, NAME
 source or variant of its `foreach` entry and every path coming from dvc.yaml. It validates the
 whole params.yaml, takes its own section (`pipeline.config.*_stage`), calls the same library
 function as the `s2` command, and prints one summary line; a known error (bad params, bad
-input, missing weights, an unwritable folder) is one line on stderr and exit status 2.
+input, missing weights, an unwritable folder) is one line on stderr and exit status 2, and a
+signal stops it as it stops `s2` (`pipeline.interrupts.run_command`, shared).
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
-import sys
-import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from pipeline import config
-from pipeline.errors import S2Error
+from pipeline.interrupts import run_command
 
 
 @dataclass(frozen=True)
@@ -91,18 +90,16 @@ def main(stage: str | Stage, argv: Sequence[str] | None = None, doc: str | None 
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s: %(message)s")
     label = f"{stage}@{args.name}"
-    try:
+    reports: list[Any] = []
+
+    def run() -> int:
         params = config.load_params(args.params)
         args.out.parent.mkdir(parents=True, exist_ok=True)
         inputs = {role: getattr(args, role) for role in spec.inputs}
-        report = spec.run(params, args.name, inputs, args.out)
-    except (S2Error, OSError) as exc:
-        if args.debug:
-            traceback.print_exc()
-        print(f"{label}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{label}: interrupted", file=sys.stderr)
-        return 130
-    print(f"{label}: wrote {args.out} ({report.summary()})")
-    return 0
+        reports.append(spec.run(params, args.name, inputs, args.out))
+        return 0
+
+    status = run_command(run, label, debug=args.debug)
+    if status == 0:
+        print(f"{label}: wrote {args.out} ({reports[0].summary()})")
+    return status

@@ -358,8 +358,8 @@ class Store:
     def __init__(self, path: str | Path, kind: str | None = None) -> None:
         self.path = Path(path)
         if not (self.path / "zarr.json").is_file():
-            why = "it does not exist" if not self.path.exists() else "no zarr.json"
-            raise StoreError(f"{self.path}: not a zarr store ({why})")
+            reason = "it does not exist" if not self.path.exists() else "no zarr.json"
+            raise StoreError(f"{self.path}: not a zarr store ({reason})")
         self._identity = store_checks.identity(self.path)
         try:
             self.group = zarr.open_group(self.path, mode="r")

@@ -93,7 +93,7 @@ def test_file_errors(tmp_path: Path) -> None:
         load_params(tmp_path / "params.yaml")
     bad = tmp_path / "params.yaml"
     (tmp_path / "dir.yaml").mkdir()
-    with pytest.raises(ConfigError, match="cannot be read"):
+    with pytest.raises(ConfigError, match=r"dir\.yaml: is a folder; give the params file"):
         load_params(tmp_path / "dir.yaml")
     bad.write_text("sources: [unclosed\n")
     with pytest.raises(ConfigError, match="not valid YAML"):

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pipeline.models.grounded_sam2 import autocast
+from pipeline.models.grounded_sam2 import autocast, frame_size_errors
 from pipeline.models.loading import ResolvedModel, load
 
 
@@ -31,9 +31,11 @@ class DepthAnything:
         self.model.to(device).eval()
 
     def preprocess(self, frames: np.ndarray) -> torch.Tensor:
-        pixel_values: torch.Tensor = self.processor(images=list(frames), return_tensors="pt")[
-            "pixel_values"
-        ]
+        # channels_last said, not guessed: a frame 3 or 1 pixels high is not channels-first.
+        with frame_size_errors("depth", frames):
+            pixel_values: torch.Tensor = self.processor(
+                images=list(frames), return_tensors="pt", input_data_format="channels_last"
+            )["pixel_values"]
         return pixel_values.to(self.device)
 
     @torch.inference_mode()
@@ -46,6 +48,8 @@ class DepthAnything:
     @torch.inference_mode()
     def predict(self, frames: np.ndarray) -> torch.Tensor:
         """(N,H,W,3) uint8 frames → (N,H,W) float32 disparity, on the model's device."""
-        depth = self.forward(self.preprocess(frames))
+        pixel_values = self.preprocess(frames)
+        with frame_size_errors("depth", frames):
+            depth = self.forward(pixel_values)
         size = (frames.shape[1], frames.shape[2])
         return F.interpolate(depth[:, None], size=size, mode="bicubic", align_corners=False)[:, 0]

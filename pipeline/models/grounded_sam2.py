@@ -21,8 +21,22 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pipeline.errors import ConfigError, ModelError
+from pipeline.errors import ConfigError, ModelError, SourceError
 from pipeline.models.loading import FETCH_HINT, ResolvedModel, load, read_json
+
+
+@contextmanager
+def frame_size_errors(role: str, frames: np.ndarray) -> Iterator[None]:
+    """A processor that cannot resize frames (1 x 500 pixels, say) becomes one clear error."""
+    try:
+        yield
+    except ValueError as exc:
+        h, w = frames.shape[1:3]
+        raise SourceError(
+            f"frames of {h}x{w} pixels cannot be prepared for the {role} model "
+            f"({str(exc).splitlines()[0][:120]}); use frames of a less extreme size"
+        ) from exc
+
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -154,9 +168,17 @@ class GroundingDino:
         from transformers.image_transforms import center_to_corners_format
 
         n, h, w = frames.shape[:3]
-        enc = self.processor(images=list(frames), text=[prompt] * n, return_tensors="pt")
+        with frame_size_errors("detector", frames):
+            enc = self.processor(
+                images=list(frames),
+                text=[prompt] * n,
+                return_tensors="pt",
+                input_data_format="channels_last",  # said, not guessed from the shape
+            )
         enc = {k: v.to(self.device) for k, v in enc.items()}
-        with autocast(self.device, False):  # fp32, TF32 off: boxes are sensitive to precision
+        # fp32, TF32 off: boxes are sensitive to precision. A frame so small that a feature
+        # level is one pixel fails in the model's group norm: the same clear error.
+        with autocast(self.device, False), frame_size_errors("detector", frames):
             out = self.model(**enc)
         probs = torch.sigmoid(out.logits.float())  # (N, queries, max_text_len)
         scores = probs.max(dim=-1).values

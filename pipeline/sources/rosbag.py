@@ -766,6 +766,10 @@ def _why_empty(bag: Bag, streams: dict[str, _Stream], aligner: Aligner, t0: int)
     return f"{bag.path}: every frame has a stale stream{stale}; raise --tolerance"
 
 
+def _at(where: str) -> Callable[[int], str]:
+    return lambda row: where
+
+
 class _Sink:
     """Appends aligned frames to the store; arrays are declared from the first frame.
 
@@ -813,7 +817,7 @@ class _Sink:
         }
         for role, rows in vectors.items():
             where = f"{self.bag.path}: {self.topics[role]} at {g / 1e9:.3f} s"
-            self.finite.check(role, rows, lambda row, where=where: where)
+            self.finite.check(role, rows, _at(where))
         if self.shape is None:
             self.shape = img.shape
             self.writer.add_array(self.key, img.shape, np.uint8)
@@ -1008,7 +1012,11 @@ def _scan(reader: AnyReader, bag: Bag) -> dict[str, Any]:
                 lag[conn.topic] += now - stamp
         if t["image"] is None and conn.msgtype in IMAGE_TYPES:
             t["image"] = _describe_image(reader, raw, conn, bag)
+    lost = {}
     for name, t in topics.items():
+        t["declared"] = reader.topics[name].msgcount
+        if t["declared"] > t["count"]:
+            lost[name] = t["declared"] - t["count"]
         if t["count"] > 1 and t["last_s"] > t["first_s"]:
             t["rate_hz"] = round((t["count"] - 1) / (t["last_s"] - t["first_s"]), 3)
         good = t["count"] - t["bad_stamps"]
@@ -1022,7 +1030,13 @@ def _scan(reader: AnyReader, bag: Bag) -> dict[str, Any]:
         "duration_s": round(reader.duration / 1e9, 6) if reader.message_count else 0.0,
         "messages": sum(t["count"] for t in topics.values()),
         "topics": list(topics.values()),
-        "notes": [bag.note] if bag.note else [],
+        "lost": lost,
+        "notes": ([bag.note] if bag.note else [])
+        + [
+            f"{name}: the index declares {topics[name]['declared']} messages, {n} of them "
+            "cannot be read (damaged file)"
+            for name, n in lost.items()
+        ],
     }
 
 
