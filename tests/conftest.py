@@ -103,3 +103,29 @@ def run_cli(capsys: pytest.CaptureFixture[str]) -> Callable[..., tuple[int, str,
         return rc, out.out, out.err
 
     return run
+
+
+@pytest.fixture(scope="session")
+def fuzz_pool(tmp_path_factory: pytest.TempPathFactory):
+    """Warm worker processes that run `s2` commands on damaged inputs (tests/fuzz.py)."""
+    from tests.fuzz import Pool
+
+    root = tmp_path_factory.mktemp("fuzz")
+    env = {**os.environ, "S2_CACHE_DIR": str(root / "cache"), "TQDM_DISABLE": "1"}
+    pool = Pool(2, env, root)
+    yield pool
+    pool.close()
+
+
+def pytest_terminal_summary(terminalreporter: Any) -> None:
+    """The hostile-input totals: inputs tried, refusals, exact imports, and the failures."""
+    from tests.fuzz import FAILURES, summary_lines
+
+    lines = summary_lines()
+    if not lines:
+        return
+    terminalreporter.section("hostile inputs")
+    for line in lines:
+        terminalreporter.write_line(line)
+    for failure in FAILURES[:20]:
+        terminalreporter.write_line(f"FAILED {failure}")

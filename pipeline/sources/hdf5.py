@@ -321,7 +321,8 @@ def _copy(
     if ds.chunks:  # whole HDF5 chunks per read: each compressed chunk is decoded once
         block = max(ds.chunks[0], block // ds.chunks[0] * ds.chunks[0])
     for start in range(0, ds.shape[0], block):
-        rows = np.asarray(ds[start : start + block], dtype=dtype)
+        with np.errstate(over="ignore"):  # beyond float32's range: inf, which `check` reports
+            rows = np.asarray(ds[start : start + block], dtype=dtype)
         check(rows, start)
         writer.append(name, rows)
 
@@ -412,28 +413,32 @@ def _write_demos(
         total=sum(plan.lengths), unit="frame", desc=f"import {src.name}", disable=not progress
     )
     data = f["data"]
-    for name, n in zip(plan.demos, plan.lengths, strict=True):
-        demo = data[name]
-
-        def check(label: str, demo: str = name) -> Callable[[np.ndarray, int], None]:
-            def run(rows: np.ndarray, start: int) -> None:
-                finite.check(label, rows, lambda row: f"{src}: {demo} step {start + row}")
-
-            return run
-
-        with h5.reading(src, name):
-            for key in plan.cameras:
-                _copy(writer, key, demo["obs"][key], np.dtype(np.uint8), _no_check)
-            for key in plan.lowdim + plan.maps:
-                _copy(writer, key, demo["obs"][key], plan.shapes[key][1], check(f"obs/{key}"))
-            _copy(writer, "action", demo["actions"], np.dtype(np.float32), check("actions"))
-        writer.end_episode()
-        bar.update(n)
-    bar.close()
+    with bar:  # closed before an error is printed, so the message starts its own line
+        for name, n in zip(plan.demos, plan.lengths, strict=True):
+            _write_demo(src, data[name], name, plan, writer, finite)
+            writer.end_episode()
+            bar.update(n)
     writer.set_meta(schema.EPISODE_NAME, np.array(plan.demos))
     writer.set_meta(schema.EPISODE_INSTRUCTION, np.array(plan.instructions))
     for key, indices in plan.filters.items():
         writer.set_meta(f"{schema.FILTER_PREFIX}{key}", np.asarray(indices, dtype=np.int64))
+
+
+def _write_demo(
+    src: Path, demo: h5py.Group, name: str, plan: _Plan, writer: StoreWriter, finite: NonFinite
+) -> None:
+    def check(label: str) -> Callable[[np.ndarray, int], None]:
+        def run(rows: np.ndarray, start: int) -> None:
+            finite.check(label, rows, lambda row: f"{src}: {name} step {start + row}")
+
+        return run
+
+    with h5.reading(src, name):
+        for key in plan.cameras:
+            _copy(writer, key, demo["obs"][key], np.dtype(np.uint8), _no_check)
+        for key in plan.lowdim + plan.maps:
+            _copy(writer, key, demo["obs"][key], plan.shapes[key][1], check(f"obs/{key}"))
+        _copy(writer, "action", demo["actions"], np.dtype(np.float32), check("actions"))
 
 
 def import_hdf5(

@@ -1,0 +1,114 @@
+"""References for the hostile-input tests: what an import of a damaged input must equal.
+
+Run in the fuzz workers (they read damaged files, which could crash a C library):
+
+- `hdf5_expected`: the file read with plain h5py, the documented way (demos in numeric order;
+  cameras are uint8 (T,H,W,3); floats as float32, integers as they are) and compared with
+  the store read with plain zarr. Independent of the importer's code.
+- `rewrite_bag`: the messages rosbags can read from a damaged bag, written again as a clean
+  bag of the same format; importing that clean bag is the reference for the damaged one (an
+  import that succeeds must be a function of what can be read, and refuse to import less
+  than the bag declares).
+- `store_consistent`: every array read through `pipeline.store.Store` equals zarr's own read.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+DEMO = re.compile(r"demo_(\d+)")
+
+
+def hdf5_expected(src: str, store: str) -> dict[str, Any]:
+    import h5py
+    import zarr
+
+    with h5py.File(src, "r") as f:
+        data = f["data"]
+        demos = sorted((int(m[1]), n) for n in data if (m := DEMO.fullmatch(n)))
+        names = [n for _, n in demos]
+        obs0 = data[names[0]]["obs"]
+        keys = sorted(obs0.keys())
+        expected: dict[str, np.ndarray] = {}
+        for key in keys:
+            parts = [np.asarray(data[n]["obs"][key][()]) for n in names]
+            dtype = parts[0].dtype
+            stored = np.float32 if dtype.kind == "f" else dtype.newbyteorder("=")
+            if dtype == np.uint8 and parts[0].ndim == 4 and parts[0].shape[-1] == 3:
+                stored = np.uint8
+            expected[key] = np.concatenate(parts).astype(stored)
+        expected["action"] = np.concatenate(
+            [np.asarray(data[n]["actions"][()]) for n in names]
+        ).astype(np.float32)
+        lengths = [len(data[n]["actions"]) for n in names]
+    group = zarr.open_group(store, mode="r")
+    got = sorted(group["data"].array_keys())
+    if got != sorted(expected):
+        return {"equal": False, "why": f"arrays {got}, expected {sorted(expected)}"}
+    for key, want in expected.items():
+        have = np.asarray(group[f"data/{key}"][:])
+        if have.dtype != want.dtype or not np.array_equal(have, want):
+            return {"equal": False, "why": f"data/{key} differs ({have.dtype} vs {want.dtype})"}
+        if have.dtype.kind == "f" and not np.isfinite(have).all():
+            return {"equal": False, "why": f"data/{key} holds NaN or inf (default policy: fail)"}
+    ends = np.asarray(group["meta/episode_ends"][:])
+    if not np.array_equal(ends, np.cumsum(lengths)):
+        return {"equal": False, "why": f"episode_ends {ends.tolist()}, expected lengths {lengths}"}
+    if [str(s) for s in group["meta/episode_name"][:]] != names:
+        return {"equal": False, "why": "episode names differ"}
+    return {"equal": True, "why": ""}
+
+
+def store_consistent(path: str) -> dict[str, Any]:
+    import zarr
+
+    from pipeline.store import Store
+
+    store = Store(path)
+    raw = zarr.open_group(path, mode="r")
+    for name, arr in store.iter_arrays():
+        mine = store.read(name) if arr.ndim == 0 else store.read_rows(name, slice(0, arr.shape[0]))
+        theirs = np.asarray(raw[name][...])
+        if mine.shape != theirs.shape or not np.array_equal(mine, theirs, equal_nan=True):
+            return {"equal": False, "why": f"{name} reads differently"}
+    return {"equal": True, "why": "", "frames": store.n_frames}
+
+
+def rewrite_bag(src: str, fmt: str, dst: str) -> dict[str, Any]:
+    """Write every message rosbags can read from `src` into a clean bag at `dst`."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag1 import Writer as Writer1
+    from rosbags.rosbag2 import StoragePlugin
+    from rosbags.rosbag2 import Writer as Writer2
+    from rosbags.typesys import Stores, get_typestore
+
+    from pipeline.sources.bag_files import Stager, find_bags
+
+    ros1 = fmt == "ros1"
+    store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+    bag = find_bags([Path(src)])[0]
+    stager = Stager(Path(dst).parent / "stage")
+    stager.root.mkdir(exist_ok=True)
+    messages: list[tuple[str, str, int, bytes]] = []
+    with AnyReader(stager.paths(bag)) as reader:
+        for conn, t, raw in reader.messages():
+            messages.append((conn.topic, conn.msgtype, t, bytes(raw)))
+    writer: Any
+    if ros1:
+        writer = Writer1(Path(dst))
+    else:
+        plugin = StoragePlugin.SQLITE3 if fmt == "sqlite3" else StoragePlugin.MCAP
+        writer = Writer2(Path(dst), version=9, storage_plugin=plugin)
+    conns: dict[tuple[str, str], Any] = {}
+    with writer:
+        for topic, msgtype, t, raw in messages:
+            if msgtype not in store.fielddefs:
+                continue
+            if (topic, msgtype) not in conns:
+                conns[topic, msgtype] = writer.add_connection(topic, msgtype, typestore=store)
+            writer.write(conns[topic, msgtype], t, raw)
+    return {"messages": len(messages)}
