@@ -37,7 +37,7 @@ FAILURES: list[str] = []
 SHOW = bool(os.environ.get("S2_FUZZ_SHOW"))
 JOB_TIMEOUT = 60.0  # seconds: a tiny input imports in well under one
 # One tqdm progress bar, as drawn on stderr: "desc:  40%|####  | 6/15 [00:00<00:00, ...]".
-PROGRESS = re.compile(r"[^\r\n]*?\d+%\|[^|]*\| *[\d.]+\w?/[\d.?]+\w? \[[^\]]*\]")
+PROGRESS = re.compile(r"[^\r\n]*?: +(\d+%\|[^|]*\| *)?[\d.]+\w?(/[\d.?]+\w?)?(\w+)? \[[^\]]*\] *")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -187,7 +187,7 @@ def verdict(result: dict[str, Any], out: Path | None) -> str:
     if result.get("traceback") or "Traceback (most recent call last)" in err:
         return "traceback"
     # Progress bars (tqdm, on stderr as in a terminal) are not messages.
-    lines = [line for line in err.splitlines() if PROGRESS.sub("", line).strip("\r ")]
+    lines = [text for line in err.splitlines() if (text := PROGRESS.sub("", line).strip("\r "))]
     errors = [line for line in lines if line.startswith("s2: error: ")]
     noise = [line for line in lines if not line.startswith(("s2: error: ", "WARNING: ", "INFO: "))]
     if result["rc"] == 2 and len(errors) == 1 and lines[-1] == errors[0] and not noise:

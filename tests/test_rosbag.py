@@ -93,7 +93,7 @@ def image_msg(ts: Any, ros1: bool, stamp: int, rgb: np.ndarray, encoding: str = 
         width=w,
         encoding=encoding,
         is_bigendian=0,
-        step=len(data) // h,
+        step=len(data) // h if h else 0,
         data=data,
     )
 

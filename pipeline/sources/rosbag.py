@@ -79,6 +79,7 @@ OPTION = {"image": "image_topic", "state": "state_topic", "action": "action_topi
 MAX_SLACK_NS = 2_000_000_000  # how long a stalled stream may hold the grid back
 MAX_FRAMES_PER_IMAGE = 50  # upsampling beyond this is a mistake (or a far-off stamp)
 MIN_FRAME_LIMIT = 1000
+MAX_SIDE = 8192  # pixels: --size beyond 8K a side is a typo, not a camera
 
 
 # ---------------------------------------------------------------------------------------------
@@ -117,23 +118,34 @@ def _open(bag: Bag, stager: Stager) -> Iterator[AnyReader]:
 
 
 def _first_line(exc: BaseException) -> str:
-    lines = " ".join(str(a) for a in exc.args).strip().splitlines()
+    text = str(exc) if isinstance(exc, UnicodeError) else " ".join(str(a) for a in exc.args)
+    lines = text.strip().splitlines()
     return (lines or [type(exc).__name__])[0][:200]
+
+
+# What rosbags says when a recording stopped early: the repair tools rebuild what is missing.
+_TRUNCATED = ("index", "header could not be read", "magic", "summary", "footer", "truncat", "eof")
 
 
 def _cannot_read(bag: Bag, paths: Sequence[Path], exc: BaseException) -> str:
     why = _first_line(exc)
     if why.startswith("Could not parse"):
-        idl = _idl_types(paths)
+        if idl := _idl_types(paths):
+            return (
+                f"{bag.path}: the message definition of {', '.join(idl)} is ROS 2 IDL that "
+                "rosbags cannot parse; re-record with .msg definitions (ros2msg) or convert "
+                "the bag"
+            )
         return (
-            f"{bag.path}: the message definition of {', '.join(idl) or 'a type'} is ROS 2 IDL "
-            "that rosbags cannot parse; re-record with .msg definitions (ros2msg) or convert "
-            "the bag"
+            f"{bag.path}: a message definition in the bag cannot be parsed ({why}); the bag "
+            "is damaged"
         )
-    if bag.ros2 and any(p.suffix == ".mcap" for p in paths):
-        hint = "if the recording was interrupted, `mcap recover` can repair the file"
-    elif bag.ros2:
+    if bag.ros2 and not any(p.suffix == ".mcap" for p in paths):
         hint = "the database looks damaged or truncated"
+    elif not any(word in why.lower() for word in _TRUNCATED):
+        hint = "the file is damaged"
+    elif bag.ros2:
+        hint = "if the recording was interrupted, `mcap recover` can repair the file"
     else:
         hint = "if the recording was interrupted, `rosbag reindex` on a copy can repair it"
     return f"{bag.path}: cannot read this bag ({why}); {hint}"
@@ -155,8 +167,13 @@ def _idl_types(paths: Sequence[Path]) -> list[str]:
 def _messages(
     reader: AnyReader, conns: Sequence[Connection], bag: Bag
 ) -> Generator[tuple[Connection, int, bytes], None, None]:
-    """rosbags' message stream with its read errors turned into one clear SourceError."""
+    """rosbags' message stream with its read errors turned into one clear SourceError.
+
+    Every storage yields messages in log-time order (sqlite by its timestamp index, ROS1 and
+    mcap by merging their chunks), so a log time that goes back means the file contradicts
+    itself (an index and a table that disagree): the bag is damaged, and refused."""
     it = reader.messages(connections=conns)
+    last = -(2**63)
     try:
         while True:
             try:
@@ -168,6 +185,13 @@ def _messages(
                     f"{bag.path}: cannot read past some point ({_first_line(exc)}); the file "
                     "is damaged or truncated"
                 ) from exc
+            if t < last:
+                raise SourceError(
+                    f"{bag.path}: a message on {conn.topic} is stored with log time "
+                    f"{t / 1e9:.3f} s after one at {last / 1e9:.3f} s; the file's index and its "
+                    "data disagree: the file is damaged"
+                )
+            last = t
             if bag.ros2 and raw[:4] == ZSTD_MAGIC:  # rosbag2 'message' compression
                 try:
                     raw = zstd.decompress(raw)
@@ -191,10 +215,19 @@ def _deserialize(reader: AnyReader, raw: bytes, conn: Connection, bag: Bag) -> A
         ) from exc
 
 
+IMAGE_FIELDS = {
+    "sensor_msgs/msg/Image": {"height", "width", "encoding", "is_bigendian", "step", "data"},
+    "sensor_msgs/msg/CompressedImage": {"format", "data"},
+}
+
+
 def _ensure_type(reader: AnyReader, bag: Bag, conn: Connection) -> None:
-    """Make `conn`'s type deserializable; standard ROS 2 types fill in missing definitions."""
+    """Make `conn`'s type deserializable; standard ROS 2 types fill in missing definitions.
+    A definition the bag carries must be whole: every type it refers to defined, and an image
+    type with the fields an image has (a damaged definition is refused here, not half-way)."""
     have = reader.typestore.fielddefs
     if conn.msgtype in have:
+        _check_definition(have, conn, bag)
         return
     std = _ros2_store().fielddefs
     if bag.ros2 and conn.msgtype in std:
@@ -212,6 +245,26 @@ def _ensure_type(reader: AnyReader, bag: Bag, conn: Connection) -> None:
         "in the bag nor a standard ROS 2 type; record with a rosbag2 that stores definitions "
         "(Iron or later) or pick another topic"
     )
+
+
+def _check_definition(defs: dict[str, Any], conn: Connection, bag: Bag) -> None:
+    seen, todo = set(), [conn.msgtype]
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        if name not in defs:
+            raise SourceError(
+                f"{bag.path}: the definition of {conn.msgtype} (topic {conn.topic}) refers to "
+                f"{name}, which the bag does not define; its message definitions are damaged"
+            )
+        todo += [n for _, desc in defs[name][1] if (n := _name_of(desc))]
+    if missing := IMAGE_FIELDS.get(conn.msgtype, set()) - {f for f, _ in defs[conn.msgtype][1]}:
+        raise SourceError(
+            f"{bag.path}: the bag's definition of {conn.msgtype} (topic {conn.topic}) lacks "
+            f"{', '.join(sorted(missing))}; its message definitions are damaged"
+        )
 
 
 def _name_of(desc: Any) -> str | None:
@@ -263,9 +316,11 @@ def parse_size(size: str | None) -> tuple[int, int] | None:
     """'HxW' -> (H, W)."""
     if size is None:
         return None
-    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", size)
+    m = re.fullmatch(r"\s*(\d{1,6})\s*[xX]\s*(\d{1,6})\s*", size)
     if not m or 0 in (h := int(m[1]), w := int(m[2])):
-        raise ConfigError(f"size {size!r}: expected HxW in pixels, e.g. 240x320")
+        raise ConfigError(f"size {size[:40]!r}: expected HxW in pixels, e.g. 240x320")
+    if max(h, w) > MAX_SIDE:
+        raise ConfigError(f"size {size!r}: at most {MAX_SIDE} pixels a side")
     return h, w
 
 
@@ -634,6 +689,7 @@ def _read_episode(
     bar: tqdm,
 ) -> EpisodeReport:
     use_header, t0, notes = _choose_clock(reader, bag, streams, cfg)
+    sink.t0 = t0
     tol = round(cfg.tolerance * 1e9)
     aligner = Aligner(
         list(streams),
@@ -789,7 +845,7 @@ class _Sink:
         self.last: tuple[bytes, np.ndarray] | None = None  # one image decoded per message
         self.finite = NonFinite(cfg.on_nonfinite)
         self.topics = {"state": cfg.state_topic, "action": cfg.action_topic}
-        self.frames = self.limit = self.images = 0
+        self.frames = self.limit = self.images = self.t0 = 0
 
     def begin(self, reader: AnyReader, bag: Bag, images: int) -> None:
         self.reader, self.bag, self.last = reader, bag, None
@@ -812,11 +868,12 @@ class _Sink:
             msg = _deserialize(self.reader, raw, conn, self.bag)
             self.last = (raw, self._sized(decode_image(msg, where), where))
         img = self.last[1]
-        vectors = {
-            r: values[r][None].astype(np.float32) for r in ("state", "action") if r in values
-        }
+        with np.errstate(over="ignore"):  # beyond float32: inf, which `finite` reports
+            vectors = {
+                r: values[r][None].astype(np.float32) for r in ("state", "action") if r in values
+            }
         for role, rows in vectors.items():
-            where = f"{self.bag.path}: {self.topics[role]} at {g / 1e9:.3f} s"
+            where = f"{self.bag.path}: {self.topics[role]} at grid time {(g - self.t0) / 1e9:.3f} s"
             self.finite.check(role, rows, _at(where))
         if self.shape is None:
             self.shape = img.shape
@@ -889,10 +946,15 @@ def import_bags(
         hasher = BackgroundDigests([f for bag in bags for f in bag.files], "a bag file")
         bar = tqdm(total=grid, desc="import bags", unit="frame", disable=not progress)
         try:
-            return _write(bags, out, cfg, stager, hasher, force=force, bar=bar)
+            result = _write(bags, out, cfg, stager, hasher, force=force, bar=bar)
         finally:
             hasher.close()
             bar.close()
+    for episode in result.episodes:  # after the progress bar, so each is a line of its own
+        for note in episode.warnings:
+            log.warning("%s: %s", episode.name, note)
+    log.info("%s: %s", out, result.summary())
+    return result
 
 
 def _vectors(cfg: BagSourceConfig) -> dict[str, _Vector]:
@@ -927,8 +989,6 @@ def _write(
             writer.end_episode()
             if bag.note:
                 report.warnings.insert(0, bag.note)
-            for note in report.warnings:
-                log.warning("%s: %s", bag.name, note)
             episodes.append(report)
         bar.total = bar.n  # the estimate from durations, corrected
         bar.refresh()
@@ -957,9 +1017,6 @@ def _write(
                 import_report=result.to_dict(),
             )
         )
-    log.info(
-        "%s: %d episodes, %d frames (%d dropped)", out, len(episodes), result.frames, result.dropped
-    )
     return result
 
 
