@@ -59,10 +59,8 @@ def main() -> None:
     for line in sys.stdin:
         job = json.loads(line)
         start = time.monotonic()
-        if job["kind"] == "cli":
-            result = run_cli(job["argv"])
-        else:
-            result = run_call(job["fn"], job["args"])
+        cli = job["kind"] == "cli"
+        result = run_cli(job["argv"]) if cli else run_call(job["fn"], job["args"])
         result["seconds"] = time.monotonic() - start
         print(RESULT_MARK + json.dumps(result), flush=True)
 

@@ -312,7 +312,7 @@ def test_damaged_bags(tmp_path: Path, fuzz_pool: Pool, fmt: str) -> None:
             for (_, _, extra, _), r, o in zip(done, refs, ref_outs, strict=True)
         ]
     )
-    for (name, _, extra, out), rewrite, run, ref_out in zip(
+    for (name, _, _, out), rewrite, run, ref_out in zip(
         done, rewrites, ref_runs, ref_outs, strict=True
     ):
         if rewrite.get("traceback"):
