@@ -18,11 +18,13 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
+from zarr.errors import ZarrUserWarning
 
 from pipeline import schema
 from pipeline.errors import StoreError
@@ -68,9 +70,12 @@ def replaced_message(path: Path, was: Any) -> str:
 
 
 def guarded(store: Store, what: str, read: Callable[[], T]) -> T:
-    """Run `read` and check that the store is still the one opened; errors as StoreError."""
+    """Run `read` and check that the store is still the one opened; errors as StoreError.
+    zarr's warnings about foreign files in the folder are not the reader's business."""
     try:
-        value = read()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ZarrUserWarning)
+            value = read()
     except StoreError:
         raise
     except Exception as exc:  # zarr and the codecs raise many types for damaged data
@@ -119,7 +124,7 @@ def validate(store: Store) -> None:
                 f"data/{key} has {rows} rows but {schema.EPISODE_ENDS} ends at frame {frames}",
             )
     for name in (schema.EPISODE_NAME, schema.EPISODE_INSTRUCTION):
-        if name in store.group:
+        if store._has(name):
             arr = store.array(name)
             if arr.shape != (episodes,):
                 raise _bad(store, f"{name} has shape {arr.shape}; expected ({episodes},)")

@@ -24,7 +24,18 @@ from typing import Any
 from pipeline.errors import SourceError
 
 _HASH_CHILD = """
-import hashlib, sys
+import hashlib, os, signal, sys, threading, time
+# The parent decides when to stop: Ctrl-C reaches the whole process group, and a child that
+# died of it first would turn the parent's clean interrupt into a hashing error.
+signal.signal(signal.SIGINT, signal.SIG_IGN)
+parent = int(sys.argv[1])
+
+def watch():  # the child dies with its parent, however the parent died (kill -9 included)
+    while os.getppid() == parent:
+        time.sleep(0.2)
+    os._exit(1)
+
+threading.Thread(target=watch, daemon=True).start()
 buf = memoryview(bytearray(1 << 20))
 for name in sys.stdin.buffer.read().split(b"\\0"):
     digest = hashlib.sha256()
@@ -57,7 +68,7 @@ class BackgroundDigests:
         self.proc: subprocess.Popen[bytes] | None = None
         if self.todo:
             self.proc = subprocess.Popen(
-                [sys.executable, "-c", _HASH_CHILD],
+                [sys.executable, "-c", _HASH_CHILD, str(os.getpid())],
                 stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,
                 stderr=subprocess.PIPE,
