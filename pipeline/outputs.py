@@ -21,6 +21,7 @@ writers) claims its output here, so the rules live once:
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import ctypes
 import ctypes.util
@@ -33,6 +34,7 @@ import os
 import shutil
 import socket
 import sys
+import time
 import uuid
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -264,14 +266,22 @@ _UNSUPPORTED = (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP)
 
 
 def remove(path: Path) -> None:
-    """Remove a file, a link (never its target) or a folder; say so if it cannot be done."""
-    try:
-        if path.is_symlink() or not path.is_dir():
-            path.unlink(missing_ok=True)
-        else:
-            shutil.rmtree(path)
-    except OSError as exc:
-        log.warning("could not remove %s: %s", path, os_error_message(exc, path))
+    """Remove a file, a link (never its target) or a folder; say so if it cannot be done.
+
+    A folder is tried a few times: a writer's I/O threads (zarr's) may still be finishing a
+    file in it when an error makes the writer give up."""
+    for attempt in range(10):
+        try:
+            if path.is_symlink() or not path.is_dir():
+                path.unlink(missing_ok=True)
+            else:
+                shutil.rmtree(path)
+        except OSError as exc:
+            if attempt == 9:
+                log.warning("could not remove %s: %s", path, os_error_message(exc, path))
+        if not os.path.lexists(path):
+            return
+        time.sleep(0.02)
 
 
 def _place(tmp: Path, out: Path) -> Path | None:
@@ -305,6 +315,24 @@ def _swap_back(old: Path, out: Path, tmp: Path) -> None:
         return
     os.rename(out, tmp)
     os.rename(old, out)
+
+
+_SWEEP: set[Path] = set()
+
+
+def _sweep() -> None:
+    for path in _SWEEP:
+        if os.path.lexists(path):
+            remove(path)
+
+
+def _sweep_at_exit(path: Path) -> None:
+    """Remove `path` again when the process ends. zarr writes a store's metadata files from a
+    thread pool; when one write fails (a full disk) the others may still land after the
+    partial folder was removed. Python joins those threads before it runs atexit handlers."""
+    if not _SWEEP:
+        atexit.register(_sweep)
+    _SWEEP.add(path)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -372,8 +400,9 @@ class OutputClaim:
         return self.out
 
     def abort(self) -> None:
-        if not self.committed and os.path.lexists(self.tmp):
+        if not self.committed:
             remove(self.tmp)
+            _sweep_at_exit(self.tmp)
 
     def close(self) -> None:
         self.abort()

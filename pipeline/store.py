@@ -10,6 +10,7 @@ through zarr itself. `Store` opens a store and refuses kinds and versions it doe
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import queue
@@ -185,20 +186,26 @@ class StoreWriter:
         self._cancel = False
         self._threads: list[threading.Thread] = []
         try:
-            self.group = zarr.open_group(self.tmp, mode="w-", zarr_format=3)
+            # zarr's calls run on its own event loop: a signal raised in the middle of one
+            # leaves that loop half-started, so signals wait for each to finish.
+            with interrupts.deferred():
+                self.group = zarr.open_group(self.tmp, mode="w-", zarr_format=3)
+                # Two threads encode and write shards (Blosc releases the GIL) while the
+                # caller reads.
+                self._threads = [
+                    threading.Thread(target=self._write_shards, daemon=True) for _ in range(WRITERS)
+                ]
+                for thread in self._threads:
+                    thread.start()
         except BaseException as exc:
+            self._cancel = True
+            self._stop_writers()
             self.claim.close()  # removes whatever of the partial was made, releases the lock
             if isinstance(exc, OSError):
                 raise StoreError(
                     f"{self.path}: cannot start writing: {os_error_message(exc)}"
                 ) from None
             raise
-        # Two threads encode and write shards (Blosc releases the GIL) while the caller reads.
-        self._threads = [
-            threading.Thread(target=self._write_shards, daemon=True) for _ in range(WRITERS)
-        ]
-        for thread in self._threads:
-            thread.start()
 
     def _write_shards(self) -> None:
         while (item := self._queue.get()) is not None:
@@ -227,9 +234,10 @@ class StoreWriter:
     def add_array(self, name: str, row_shape: Sequence[int], dtype: Any) -> None:
         """Declare a per-frame array `data/<name>` with rows of `row_shape`."""
         key = f"{schema.DATA}/{name}"
-        self.arrays[key] = _ArrayWriter(
-            self.tmp, key, tuple(row_shape), np.dtype(dtype), self._queue, self.group
-        )
+        with self._io(), interrupts.deferred():  # a zarr call (see __init__)
+            self.arrays[key] = _ArrayWriter(
+                self.tmp, key, tuple(row_shape), np.dtype(dtype), self._queue, self.group
+            )
 
     def append(self, name: str, rows: np.ndarray) -> None:
         """Add rows to `data/<name>` (converted to its dtype)."""
@@ -289,10 +297,20 @@ class StoreWriter:
         open_rows = {k: a.rows for k, a in self.arrays.items() if a.rows != closed}
         if open_rows:
             raise StoreError(f"{self.path}: rows after the last end_episode(): {open_rows}")
+        interrupts.check()
+        with self._io(), interrupts.deferred():  # zarr calls: a signal is raised after them
+            self._finish(attrs)
+        self.claim.commit()
+        self.claim.close()
+        return self.path
+
+    def _finish(self, attrs: dict[str, Any]) -> None:
+        """The last shards, meta arrays and root attributes, into the partial store."""
         for a in self.arrays.values():
             a.finish()
         self._stop_writers()
-        self._check()
+        if self._error is not None:
+            self._check()
         ends = np.asarray(self.episode_ends, dtype=np.int64)
         self.group.create_array(schema.EPISODE_ENDS, data=ends, chunks=(max(1, len(ends)),))
         for name, values in self._meta.items():
@@ -314,9 +332,14 @@ class StoreWriter:
         full[schema.ATTR_GENERATION] = self._generation(full)
         json.dumps(full)  # attributes are JSON; fail here rather than half-way through zarr
         self.group.attrs.update(full)
-        self.claim.commit()
-        self.claim.close()
-        return self.path
+
+    @contextlib.contextmanager
+    def _io(self) -> Iterator[None]:
+        """An OSError of zarr's writes (a full disk, say) names this store."""
+        try:
+            yield
+        except OSError as exc:
+            raise StoreError(f"{self.path}: writing failed: {os_error_message(exc)}") from exc
 
     def _generation(self, attrs: dict[str, Any]) -> str:
         """A token naming what this store holds: the same inputs, params and code give the same
