@@ -360,11 +360,13 @@ class OutputClaim:
         self.force, self.owned, self.what = force, owned, what
         check_output(self.out, inputs=self.inputs, force=force, owned=owned, what=what)
         self.lock = OutputLock(self.out)
-        self.lock.acquire()
         try:
-            # Checked again under the lock: the first check may have raced another writer.
-            check_output(self.out, inputs=self.inputs, force=force, owned=owned, what=what)
-            self._remove_stale()
+            # Signals wait while the lock is taken, so a lock file is never left half-made.
+            with interrupts.deferred():
+                self.lock.acquire()
+                # Checked again under the lock: the first check may have raced another writer.
+                check_output(self.out, inputs=self.inputs, force=force, owned=owned, what=what)
+                self._remove_stale()
         except BaseException:
             self.lock.release()
             raise

@@ -176,8 +176,6 @@ class StoreWriter:
             raise ValueError(f"unknown store kind {kind!r}")
         self.path = Path(path)
         self.kind = kind
-        self.claim = claim_output(self.path, inputs=inputs, force=force)
-        self.tmp = self.claim.tmp
         self.arrays: dict[str, _ArrayWriter] = {}
         self.episode_ends: list[int] = []
         self._meta: dict[str, np.ndarray] = {}
@@ -185,10 +183,14 @@ class StoreWriter:
         self._error: BaseException | None = None
         self._cancel = False
         self._threads: list[threading.Thread] = []
+        claim = None
         try:
-            # zarr's calls run on its own event loop: a signal raised in the middle of one
-            # leaves that loop half-started, so signals wait for each to finish.
+            # Signals wait until the writer is whole (claimed, its zarr group open, its
+            # threads started): zarr's calls run on its own event loop, and a signal raised
+            # in the middle of one leaves that loop half-started.
             with interrupts.deferred():
+                self.claim = claim = claim_output(self.path, inputs=inputs, force=force)
+                self.tmp = claim.tmp
                 self.group = zarr.open_group(self.tmp, mode="w-", zarr_format=3)
                 # Two threads encode and write shards (Blosc releases the GIL) while the
                 # caller reads.
@@ -200,7 +202,8 @@ class StoreWriter:
         except BaseException as exc:
             self._cancel = True
             self._stop_writers()
-            self.claim.close()  # removes whatever of the partial was made, releases the lock
+            if claim is not None:
+                claim.close()  # removes whatever of the partial was made, releases the lock
             if isinstance(exc, OSError):
                 raise StoreError(
                     f"{self.path}: cannot start writing: {os_error_message(exc)}"

@@ -171,7 +171,7 @@ def test_force_under_a_reader(big_h5: Path, undisturbed: Path, tmp_path: Path) -
         [*S2, "import", "hdf5", other, out, "--force"], capture_output=True, env=_env(tmp_path)
     )
     assert done.returncode == 0, done.stderr
-    with pytest.raises(Exception, match="was replaced while being read .* open it again"):
+    with pytest.raises(Exception, match=r"was replaced while being read .* open it again"):
         reader.episode(0, ["action"])
     assert Store(out).episode(0, ["action"])["action"].shape == first.shape
 
@@ -220,7 +220,7 @@ def test_ctrl_c_swallowed_by_a_finaliser_still_stops_the_import(
     out = tmp_path / "out.zarr"
     rc, _, err = run_cli("import", "hdf5", sample_h5, out)
     assert rc == 130 and err.strip().endswith("s2: interrupted (SIGINT); no partial output is left")
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["cache"]
+    assert [p.name for p in tmp_path.iterdir() if p.name != "cache"] == []
 
 
 def _can_mount_tmpfs() -> bool:
