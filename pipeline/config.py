@@ -243,7 +243,7 @@ class AssembleStage:
 def _variant(params: Params, name: str, origin: str) -> VariantConfig:
     if name not in params.variants:
         known = ", ".join(params.variants) or "none defined"
-        raise ConfigError(f"{origin}: no variant {name!r} under variants (known: {known})")
+        raise ConfigError(f"{origin}: no variant {_short(name)} under variants (known: {known})")
     return params.variants[name]
 
 
@@ -264,7 +264,7 @@ def assemble_stage(params: Params, variant: str, origin: str = "params.yaml") ->
 def source_stage(params: Params, source: str, origin: str = "params.yaml") -> SourceConfig:
     if source not in params.sources:
         known = ", ".join(params.sources) or "none defined"
-        raise ConfigError(f"{origin}: no source {source!r} under sources (known: {known})")
+        raise ConfigError(f"{origin}: no source {_short(source)} under sources (known: {known})")
     return params.sources[source]
 
 
@@ -331,7 +331,7 @@ def _convert_tagged(options: list[Any], value: Any, where: str) -> Any:
         if value["kind"] in typing.get_args(_hints(option)["kind"]):
             return _build(option, value, where)
     allowed = ", ".join(repr(typing.get_args(_hints(o)["kind"])[0]) for o in options)
-    raise ConfigError(f"{where}.kind is {value['kind']!r}; allowed: {allowed}")
+    raise ConfigError(f"{where}.kind is {_short(value['kind'])}; allowed: {allowed}")
 
 
 Label = Callable[[str], str]
@@ -403,15 +403,16 @@ def parse_params(data: Any, origin: str = "params.yaml") -> Params:
     for name, variant in params.variants.items():
         if variant.source not in params.sources:
             raise ConfigError(
-                f"{origin}: variants.{name}.source is {variant.source!r}, which is not in sources "
-                f"({', '.join(params.sources) or 'none defined'})"
+                f"{origin}: variants.{name}.source is {_short(variant.source)}, which is not in "
+                f"sources ({', '.join(params.sources) or 'none defined'})"
             )
         check_prompt(variant.prompt, f"{origin}: variants.{name}.prompt")
     for name, exp in params.experiments.items():
         for ref, key in [(exp.variant, "variant"), *((v, "eval_on") for v in exp.eval_on)]:
             if ref not in params.variants:
                 raise ConfigError(
-                    f"{origin}: experiments.{name}.{key} names {ref!r}, which is not in variants"
+                    f"{origin}: experiments.{name}.{key} names {_short(ref)}, which is not in "
+                    "variants"
                 )
     return params
 

@@ -96,8 +96,9 @@ def load_yaml(path: Path, data: bytes) -> Any:
             f"{path}: line {line}: byte 0x{data[exc.start]:02x} is not UTF-8 text; save the "
             "file as UTF-8"
         ) from None
-    loader = _Loader(text)
+    loader = None
     try:
+        loader = _Loader(text)  # the reader checks the characters here already
         root = loader.get_single_node()
         if root is None:
             return None
@@ -110,4 +111,5 @@ def load_yaml(path: Path, data: bytes) -> Any:
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML: {exc}".replace("\n", " ")) from None
     finally:
-        loader.dispose()
+        if loader is not None:
+            loader.dispose()
