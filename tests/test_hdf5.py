@@ -385,3 +385,76 @@ def test_robocasa_extras_are_ignored_and_obs_action_clash(tmp_path: Path) -> Non
         tmp_path,
         "obs/action would clash",
     )
+
+
+def test_libero_and_robosuite_layouts(tmp_path: Path) -> None:
+    """Cameras by their data (LIBERO's *_rgb), maps keep their dtype (robosuite depth and
+    segmentation ids), the instruction from LIBERO's problem_info."""
+    rng = np.random.default_rng(5)
+    demos = {}
+    for i, n in ((0, 4), (1, 3)):
+        demos[f"demo_{i}"] = {
+            "obs": {
+                "agentview_rgb": rng.integers(0, 256, (n, 8, 8, 3), dtype=np.uint8),
+                "eye_in_hand_rgb": rng.integers(0, 256, (n, 8, 8, 3), dtype=np.uint8),
+                "ee_pos": rng.normal(size=(n, 3)),
+                "agentview_depth": rng.random((n, 8, 8, 1)).astype(np.float32),
+                "agentview_segmentation_instance": rng.integers(0, 40, (n, 8, 8, 1)).astype(
+                    np.int32
+                ),
+            },
+            "actions": rng.normal(size=(n, 7)),
+        }
+    src = write_robomimic(tmp_path / "libero.hdf5", demos)
+    with h5py.File(src, "r+") as f:
+        f["data"].attrs["problem_info"] = json.dumps(
+            {"problem_name": "libero_tabletop", "language_instruction": "open the top drawer"}
+        )
+    report = import_hdf5(src, tmp_path / "o.zarr")
+    store = Store(tmp_path / "o.zarr")
+    assert report.cameras == ["agentview_rgb", "eye_in_hand_rgb"] == store.cameras()
+    assert report.lowdim == ["ee_pos"] and store.attrs["lowdim"] == ["ee_pos"]
+    assert report.maps == ["agentview_depth", "agentview_segmentation_instance"]
+    seg = store.array("agentview_segmentation_instance")
+    assert seg.dtype == np.int32 and seg.shape == (7, 8, 8, 1)
+    expected = np.concatenate([d["obs"]["agentview_segmentation_instance"] for d in demos.values()])
+    np.testing.assert_array_equal(seg[:], expected)
+    assert store.array("agentview_depth").dtype == np.float32
+    assert store.array("agentview_rgb").dtype == np.uint8
+    assert store.meta_strings("meta/episode_instruction") == ["open the top drawer"] * 2
+
+
+def test_unknown_filter_names_are_counted(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    rng = np.random.default_rng(6)
+    src = write_robomimic(
+        tmp_path / "f.hdf5",
+        {"demo_1": random_demo(rng, 3), "demo_2": random_demo(rng, 2)},
+        masks={"train": ["demo_1", "demo_7", "demo_9"], "valid": ["demo_2"]},
+    )
+    report = import_hdf5(src, tmp_path / "o.zarr")
+    assert report.filters["train"] == {
+        "kept": 1,
+        "unknown": ["demo_7", "demo_9"],
+        "not_imported": 0,
+    }
+    assert "mask/train: 2 names are not demos in data ('demo_7' and 1 more)" in caplog.text
+    store = Store(tmp_path / "o.zarr")
+    assert store.filter_keys() == {"train": [0], "valid": [1]}
+    assert store.attrs["import_report"]["filters"]["train"]["unknown"] == ["demo_7", "demo_9"]
+    subset = import_hdf5(src, tmp_path / "v.zarr", filter_key="valid")
+    assert subset.filters["train"]["not_imported"] == 1
+
+
+def test_nonfinite_policy_keep_counts(tmp_path: Path, run_cli) -> None:
+    rng = np.random.default_rng(7)
+    demo = random_demo(rng, 4)
+    demo["actions"][1, 2] = np.nan
+    demo["obs"]["robot0_eef_pos"][0, :] = np.inf
+    src = write_robomimic(tmp_path / "n.hdf5", {"demo_1": demo})
+    rc, _, err = run_cli("import", "hdf5", src, tmp_path / "o.zarr")
+    assert rc == 2 and "pass --on-nonfinite keep" in err and not (tmp_path / "o.zarr").exists()
+    rc, _, _ = run_cli("import", "hdf5", src, tmp_path / "o.zarr", "--on-nonfinite", "keep")
+    assert rc == 0
+    report = Store(tmp_path / "o.zarr").attrs["import_report"]
+    assert report["nonfinite"] == {"actions": 1, "obs/robot0_eef_pos": 3}
+    assert Store(tmp_path / "o.zarr").attrs["params"]["on_nonfinite"] == "keep"

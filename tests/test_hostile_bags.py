@@ -345,3 +345,15 @@ def _check_reports(tally: Tally, variants: list[Any], outs: list[Path], results:
         lossy = name.startswith(("declares_more", "chunk_ends_early"))
         if lossy and name.endswith("--on-lost-messages import") and not episode["lost"]:
             tally.failures.append(f"{tally.family}/{name}: lost messages not counted: {episode}")
+
+
+def test_bags_info_compares_declared_counts(tmp_path: Path, run_cli) -> None:
+    good = _write(tmp_path / "good", "mcap", "none", _small())
+    bad = _damaged(good, tmp_path, "bad", _mcap_declares_more)
+    rc, out, err = run_cli("bags", "info", bad)
+    assert rc == 2 and "the index declares messages that cannot be read" in err
+    assert "/cam/image: the index declares 11 messages, 1 of them cannot be read" in out
+    rc, out, _ = run_cli("bags", "info", good, "--json")
+    info = json.loads(out[out.index("[") :])
+    assert rc == 0 and info[0]["lost"] == {}
+    assert {t["topic"]: t["declared"] for t in info[0]["topics"]}[IMAGE] == 10
