@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from pipeline import __version__, interrupts
+from pipeline.cli_storage import add_storage_options, storage_options
 
 FORCE_HELP = "replace OUT if it is a store s2-pipeline wrote (anything else is refused)"
 ATTR_WIDTH = 160  # inspect's text output cuts long attribute values to this many characters
@@ -47,6 +48,7 @@ def _register_core(groups: Groups) -> None:
         help="obs key of a low-dim observation (repeatable; default: every other obs key)",
     )
     p.add_argument("--filter-key", metavar="K", help="import only the demos of mask/K")
+    add_storage_options(p)
     p.add_argument(
         "--on-nonfinite",
         choices=["fail", "keep"],
@@ -103,6 +105,7 @@ def _cmd_import_hdf5(args: argparse.Namespace) -> int:
         lowdim=args.lowdim,
         filter_key=args.filter_key,
         on_nonfinite=args.on_nonfinite,
+        storage=storage_options(args),
         force=args.force,
         progress=True,
     )
@@ -192,7 +195,7 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
 
 def _registrars() -> list[Callable[[Groups], None]]:
     regs: list[Callable[[Groups], None]] = [_register_core]
-    for module in ("pipeline.cli_bags", "pipeline.cli_models"):
+    for module in ("pipeline.cli_bags", "pipeline.cli_models", "pipeline.cli_pipeline"):
         try:
             mod = __import__(module, fromlist=["register"])
         except ModuleNotFoundError as exc:

@@ -11,6 +11,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from pipeline.cli_storage import add_storage_options, storage_options
 from pipeline.config import BagSourceConfig, flag, parse_section
 from pipeline.errors import SourceError
 
@@ -95,6 +96,7 @@ def register(groups: Groups) -> None:
     p.add_argument(
         "--on-bad-stamp", choices=["log", "fail"], default="log", help="an invalid header stamp"
     )
+    add_storage_options(p)
     p.add_argument(
         "--on-nonfinite",
         choices=["fail", "keep"],
@@ -164,6 +166,7 @@ def config_from_args(args: argparse.Namespace) -> BagSourceConfig:
         "kind": "bags",
         "path": str(args.paths[0]),
         "joint_names": joints,
+        "storage": storage_options(args),
         **{
             key: getattr(args, key)
             for key in (

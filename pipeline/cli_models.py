@@ -263,25 +263,13 @@ def _label(classes: list[str], index: int) -> str:
     return classes[index] if 0 <= index < len(classes) else "?"
 
 
-# A small perceptual colour map (viridis anchors) for depth: near is bright.
-_VIRIDIS = np.array(
-    [[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], np.float32
-)
-
-
-def colorize(depth: np.ndarray) -> np.ndarray:
-    """(H,W) in [0,1] → (H,W,3) uint8."""
-    x = np.clip(depth, 0, 1) * (len(_VIRIDIS) - 1)
-    i = np.minimum(x.astype(int), len(_VIRIDIS) - 2)
-    t = (x - i)[..., None]
-    return ((1 - t) * _VIRIDIS[i] + t * _VIRIDIS[i + 1]).astype(np.uint8)
-
-
 def render(
     frames: np.ndarray, mask: np.ndarray, depth: np.ndarray, result: Any, *, smoke: bool
 ) -> Any:
     """One row per frame: RGB | RGB dimmed with the mask in red, boxes and labels | depth."""
     from PIL import Image, ImageDraw
+
+    from pipeline.preview import colorize, overlay
 
     n, h, w = frames.shape[:3]
     scale = max(1, -(-256 // h))  # small camera frames are enlarged so labels stay legible
@@ -292,10 +280,7 @@ def render(
     if smoke:
         draw.text((2, 1), "SMOKE MODELS - NOT MEANINGFUL", fill=(255, 64, 64))
     for i in range(n):
-        rgb = frames[i].astype(np.float32)
-        m = mask[i][..., None]
-        over = rgb * (1 - 0.6 * m) * 0.7 + m * 0.6 * np.array([255, 40, 40], np.float32)
-        panels = [frames[i], over.clip(0, 255).astype(np.uint8), colorize(depth[i])]
+        panels = [frames[i], overlay(frames[i], mask[i]), colorize(depth[i])]
         y0 = banner + i * sh
         for j, panel in enumerate(panels):
             im = Image.fromarray(panel).resize((sw, sh), Image.Resampling.NEAREST)

@@ -76,6 +76,26 @@ class ModelsConfig:
     dir: str | None = None
 
 
+ImageCodec = Literal["lz4", "zstd", "jpegxl", "h264"]
+
+
+@dataclass(frozen=True)
+class StorageConfig:
+    """How an import stores its camera frames (README, "Storage and codecs", has the figures).
+
+    `images`: `jpegxl` lossless JPEG-XL (the default: about half the raw size on camera frames);
+    `zstd` Blosc zstd with bit shuffling (lossless, opens with zarr alone); `lz4` Blosc lz4
+    (lossless, fastest, barely compresses noisy frames); `h264` H.264 in RGB at `crf`, lossy, for
+    camera frames only: masks, depth, low-dim and actions are always stored losslessly.
+    `chunk_frames`: frames per chunk (null: the layout's rule; h264 codes each chunk as one
+    group of pictures).
+    """
+
+    images: ImageCodec = "jpegxl"
+    crf: int = field(default=14, metadata={"range": (0, 51)})  # h264: 0 lossless .. 51 worst
+    chunk_frames: int | None = field(default=None, metadata={"range": (1, 1024)})
+
+
 @dataclass(frozen=True)
 class Hdf5SourceConfig:
     """A robomimic / RoboCasa HDF5 file."""
@@ -86,6 +106,7 @@ class Hdf5SourceConfig:
     lowdim: list[str] | None = None  # None: every other obs/* key
     filter_key: str | None = None  # import only this mask/<key> subset
     on_nonfinite: Literal["fail", "keep"] = "fail"  # NaN / inf in actions or obs: refuse, or keep
+    storage: StorageConfig = StorageConfig()  # how the camera frames are stored
 
 
 @dataclass(frozen=True)
@@ -120,6 +141,7 @@ class BagSourceConfig:
     # A bag whose index declares more messages than can be read: refuse, or import what can be
     # read (the report counts what was lost).
     on_lost_messages: Literal["fail", "import"] = "fail"
+    storage: StorageConfig = StorageConfig()  # how the camera frames are stored
 
 
 SourceConfig = Hdf5SourceConfig | BagSourceConfig
@@ -179,8 +201,11 @@ class RayConfig:
     `num_gpus_per_actor` GPUs; Ray would then run torch on `cpus_per_actor` threads, so the
     thread count is set explicitly: `threads_per_actor` (null: the node's cores / actors).
     Episodes are cut into tasks of at most `frames_per_task` frames, which bounds memory.
+    `enabled: false` runs the models in the stage's own process instead (no Ray start-up: small
+    jobs, laptops, tests); the stores are the same bytes either way.
     """
 
+    enabled: bool = True
     address: str | None = None
     num_gpus_per_actor: float = field(default=0, metadata={"range": (0.0, None)})
     actors: int = field(default=1, metadata={"range": (1, 1024)})
@@ -268,6 +293,9 @@ def source_stage(params: Params, source: str, origin: str = "params.yaml") -> So
     return params.sources[source]
 
 
+_SINGULAR = {"sources": "source", "variants": "variant", "experiments": "experiment"}
+
+
 def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
 
@@ -305,7 +333,8 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
         if not isinstance(value, dict):
             raise ConfigError(f"{where} must be a mapping, got {_short(value)}")
         return {
-            check_name(k, where): _convert(args[1], v, f"{where}.{k}") for k, v in value.items()
+            check_name(k, _SINGULAR.get(where, where)): _convert(args[1], v, f"{where}.{k}")
+            for k, v in value.items()
         }
     if dataclasses.is_dataclass(tp):
         return _build(tp, value, where)

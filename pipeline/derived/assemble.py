@@ -22,6 +22,7 @@ from pipeline.config import AssembleStage
 from pipeline.derived import StageReport
 from pipeline.errors import StoreError
 from pipeline.features import normalize_prompt
+from pipeline.outputs import check_output
 from pipeline.store import Store, StoreWriter
 
 
@@ -54,6 +55,7 @@ def build_dataset(
     progress: bool = False,
 ) -> StageReport:
     """Write variant `cfg.variant`'s dataset from its imported, depth and mask stores."""
+    check_output(out, inputs=[imported, depth, mask], force=force)
     src, dep, msk = Store(imported, "imported"), Store(depth, "depth"), Store(mask, "mask")
     _check_same_episodes(src, [dep, msk])
     if msk.attrs.get("prompt") != normalize_prompt(cfg.prompt):

@@ -16,6 +16,8 @@ from pipeline.derived import StageReport
 from pipeline.derived.common import executor_for, run_model_stage, select_cameras
 from pipeline.derived.tasks import DepthTask, Executor, finish_depth
 from pipeline.features import SpatialSemanticEncoder
+from pipeline.models.loading import absolute
+from pipeline.outputs import check_output
 from pipeline.store import Store
 
 
@@ -29,11 +31,12 @@ def build_depth(
     progress: bool = False,
 ) -> StageReport:
     """Write the depth store of the imported store `imported` at `out`."""
+    check_output(out, inputs=[imported], force=force)  # before any model loads
     store = Store(imported, "imported")
     cameras = select_cameras(store, None, "depth")
     encoder = SpatialSemanticEncoder(cfg.models, None, cfg.depth)
     models = encoder.provenance(("depth",))["models"]  # resolves: missing weights fail here
-    task = DepthTask(str(imported), tuple(cameras), cfg.models, cfg.depth)
+    task = DepthTask(str(imported.resolve()), tuple(cameras), absolute(cfg.models), cfg.depth)
     attrs = schema.provenance(
         params={"depth": to_dict(cfg.depth)},
         source=store.attrs.get(schema.ATTR_SOURCE, {}),

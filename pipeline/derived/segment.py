@@ -16,6 +16,8 @@ from pipeline.derived import StageReport
 from pipeline.derived.common import executor_for, run_model_stage, select_cameras
 from pipeline.derived.tasks import Executor, Result, SegmentTask
 from pipeline.features import SpatialSemanticEncoder, normalize_prompt, prompt_classes
+from pipeline.models.loading import absolute
+from pipeline.outputs import check_output
 from pipeline.store import Store
 
 
@@ -31,11 +33,14 @@ def build_masks(
     """Write the mask store of variant `cfg.variant` from the imported store `imported`."""
     check_prompt(cfg.prompt, f"variants.{cfg.variant}.prompt")
     prompt, classes = normalize_prompt(cfg.prompt), prompt_classes(cfg.prompt)
+    check_output(out, inputs=[imported], force=force)  # before any model loads
     store = Store(imported, "imported")
     cameras = select_cameras(store, cfg.cameras, f"variants.{cfg.variant}.cameras")
     encoder = SpatialSemanticEncoder(cfg.models, cfg.segment, None)
     models = encoder.provenance(("detector", "segmenter"))["models"]
-    task = SegmentTask(str(imported), tuple(cameras), cfg.models, cfg.segment, prompt)
+    task = SegmentTask(
+        str(imported.resolve()), tuple(cameras), absolute(cfg.models), cfg.segment, prompt
+    )
     attrs = schema.provenance(
         params={
             "variant": cfg.variant,
@@ -73,5 +78,6 @@ def build_masks(
             force=force,
             progress=progress,
         )
-    report.counts["frames without detection"] = sum(empty.values())
+    for cam, n in empty.items():
+        report.counts[f"{cam} frames without detection"] = n
     return report

@@ -79,6 +79,9 @@ class _Plan:
     filters: dict[str, list[int]]  # filter key -> indices into demos
     filter_report: dict[str, dict[str, Any]]
     env_args: Any
+    # Per demo, per obs key: (read straight into the shard buffer, rows per read otherwise),
+    # found out once here: each h5py property costs tens of microseconds.
+    reads: list[dict[str, tuple[bool, int]]] = field(default_factory=list)
 
 
 def demo_order(names: Sequence[str]) -> list[str]:
@@ -221,7 +224,7 @@ def _plan(src: Path, f: h5py.File, cfg: Hdf5SourceConfig) -> _Plan:
             )
         h5.numeric(src, ds, f"observation {key}")
         shapes[key] = (tuple(ds.shape[1:]), stored_dtype(ds.dtype))
-    action_shape = _check_demos(src, demos, groups, cams, low, shapes)
+    action_shape, reads = _check_demos(src, demos, groups, cams, low, shapes)
     lengths = [_actions(src, g).shape[0] for g in groups]
     filters, filter_report, notes = _filter_indices(filter_names, demos, all_demos)
     for note in notes:
@@ -238,6 +241,7 @@ def _plan(src: Path, f: h5py.File, cfg: Hdf5SourceConfig) -> _Plan:
         filters=filters,
         filter_report=filter_report,
         env_args=h5.json_attr(src, data, "env_args"),
+        reads=reads,
     )
 
 
@@ -259,15 +263,18 @@ def _check_demos(
     cams: list[str],
     low: list[str],
     shapes: dict[str, tuple[tuple[int, ...], np.dtype]],
-) -> tuple[int, ...]:
-    """Every demo has every key, of the first demo's row shape, as long as its actions."""
+) -> tuple[tuple[int, ...], list[dict[str, tuple[bool, int]]]]:
+    """Every demo has every key, of the first demo's row shape, as long as its actions; and
+    how each of its datasets will be read."""
     action_shape: tuple[int, ...] | None = None
+    reads: list[dict[str, tuple[bool, int]]] = []
     for name, demo in zip(demos, groups, strict=True):
         where = f"{src}: {name}"
         obs = h5.group(src, demo, "obs", "obs")
         if obs is None:
             raise SourceError(f"{where} has no obs group; {STATES_TO_OBS}")
         actions = _actions(src, demo)
+        demo_reads: dict[str, tuple[bool, int]] = {}
         n = actions.shape[0]
         if n == 0:
             raise SourceError(f"{where} has zero steps; remove it or filter it out with a mask key")
@@ -295,32 +302,44 @@ def _check_demos(
                 raise SourceError(
                     f"{where}: obs/{key} is {ds.dtype}, in {demos[0]} {shapes[key][1]}"
                 )
+            demo_reads[key] = _read_plan(ds, shapes[key][1])
+        demo_reads["actions"] = _read_plan(actions, np.dtype(np.float32))
+        reads.append(demo_reads)
     assert action_shape is not None
-    return action_shape
+    return action_shape, reads
+
+
+def _read_plan(ds: h5py.Dataset, dtype: np.dtype) -> tuple[bool, int]:
+    if ds.dtype == dtype and ds.compression is None:
+        return True, 0
+    row_bytes = max(1, int(np.prod(ds.shape[1:])) * ds.dtype.itemsize)
+    block = max(1, BLOCK_BYTES // row_bytes)
+    if ds.chunks:  # whole HDF5 chunks per read: each compressed chunk is decoded once
+        block = max(ds.chunks[0], block // ds.chunks[0] * ds.chunks[0])
+    return False, block
 
 
 def _copy(
     writer: StoreWriter,
     name: str,
     ds: h5py.Dataset,
+    n: int,
     dtype: np.dtype,
+    read: tuple[bool, int],
     check: Callable[[np.ndarray, int], None],
 ) -> None:
     """Stream one dataset into the store: HDF5 reads (and casts) straight into shard buffers;
     `check(rows, first_step)` sees every block as it will be stored."""
-    if ds.dtype == dtype and ds.compression is None:
+    direct, block = read
+    if direct:
 
         def read_into(dest: np.ndarray, start: int, stop: int) -> None:
             ds.read_direct(dest, np.s_[start:stop])
             check(dest, start)
 
-        writer.fill(name, ds.shape[0], read_into)
+        writer.fill(name, n, read_into)
         return
-    row_bytes = max(1, int(np.prod(ds.shape[1:])) * ds.dtype.itemsize)
-    block = max(1, BLOCK_BYTES // row_bytes)
-    if ds.chunks:  # whole HDF5 chunks per read: each compressed chunk is decoded once
-        block = max(ds.chunks[0], block // ds.chunks[0] * ds.chunks[0])
-    for start in range(0, ds.shape[0], block):
+    for start in range(0, n, block):
         with np.errstate(over="ignore"):  # beyond float32's range: inf, which `check` reports
             rows = np.asarray(ds[start : start + block], dtype=dtype)
         check(rows, start)
@@ -354,7 +373,7 @@ def import_source(
             cameras=plan.cameras, lowdim=plan.lowdim, maps=plan.maps, filters=plan.filter_report
         )
         finite = NonFinite(cfg.on_nonfinite)
-        with StoreWriter(out, "imported", force=force, inputs=[src]) as writer:
+        with StoreWriter(out, "imported", force=force, inputs=[src], storage=cfg.storage) as writer:
             _write_demos(src, f, plan, writer, finite, progress)
             report.nonfinite = finite.report()
             report.warnings = [
@@ -414,8 +433,8 @@ def _write_demos(
     )
     data = f["data"]
     with bar:  # closed before an error is printed, so the message starts its own line
-        for name, n in zip(plan.demos, plan.lengths, strict=True):
-            _write_demo(src, data[name], name, plan, writer, finite)
+        for name, n, reads in zip(plan.demos, plan.lengths, plan.reads, strict=True):
+            _write_demo(src, data[name], name, n, reads, plan, writer, finite)
             writer.end_episode()
             bar.update(n)
     writer.set_meta(schema.EPISODE_NAME, np.array(plan.demos))
@@ -425,7 +444,14 @@ def _write_demos(
 
 
 def _write_demo(
-    src: Path, demo: h5py.Group, name: str, plan: _Plan, writer: StoreWriter, finite: NonFinite
+    src: Path,
+    demo: h5py.Group,
+    name: str,
+    n: int,
+    reads: dict[str, tuple[bool, int]],
+    plan: _Plan,
+    writer: StoreWriter,
+    finite: NonFinite,
 ) -> None:
     def check(label: str) -> Callable[[np.ndarray, int], None]:
         def run(rows: np.ndarray, start: int) -> None:
@@ -434,11 +460,15 @@ def _write_demo(
         return run
 
     with h5.reading(src, name):
+        obs = demo["obs"]
         for key in plan.cameras:
-            _copy(writer, key, demo["obs"][key], np.dtype(np.uint8), _no_check)
+            _copy(writer, key, obs[key], n, np.dtype(np.uint8), reads[key], _no_check)
         for key in plan.lowdim + plan.maps:
-            _copy(writer, key, demo["obs"][key], plan.shapes[key][1], check(f"obs/{key}"))
-        _copy(writer, "action", demo["actions"], np.dtype(np.float32), check("actions"))
+            dtype = plan.shapes[key][1]
+            _copy(writer, key, obs[key], n, dtype, reads[key], check(f"obs/{key}"))
+        actions = demo["actions"]
+        f32 = np.dtype(np.float32)
+        _copy(writer, "action", actions, n, f32, reads["actions"], check("actions"))
 
 
 def import_hdf5(
@@ -449,10 +479,12 @@ def import_hdf5(
     lowdim: list[str] | None = None,
     filter_key: str | None = None,
     on_nonfinite: str = "fail",
+    storage: dict[str, Any] | None = None,
     force: bool = False,
     progress: bool = False,
 ) -> Hdf5ImportReport:
-    """`import_source` with the config given as keywords (validated as params.yaml's are)."""
+    """`import_source` with the config given as keywords (validated as params.yaml's are);
+    `storage` is the source's `storage` section (None: its defaults)."""
     cfg = parse_section(
         Hdf5SourceConfig,
         {
@@ -462,6 +494,7 @@ def import_hdf5(
             "lowdim": lowdim,
             "filter_key": filter_key,
             "on_nonfinite": on_nonfinite,
+            "storage": storage,
         },
         "hdf5 import",
     )

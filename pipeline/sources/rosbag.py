@@ -977,7 +977,8 @@ def _write(
     vectors = _vectors(cfg)
     episodes = []
     topics: dict[str, str] = {}
-    with StoreWriter(out, "imported", force=force, inputs=[b.path for b in bags]) as writer:
+    inputs = [b.path for b in bags]
+    with StoreWriter(out, "imported", force=force, inputs=inputs, storage=cfg.storage) as writer:
         sink = _Sink(writer, cfg)
         for bag in bags:
             with _open(bag, stager) as reader:
