@@ -190,7 +190,10 @@ def verdict(result: dict[str, Any], out: Path | None) -> str:
     lines = [text for line in err.splitlines() if (text := PROGRESS.sub("", line).strip("\r "))]
     errors = [line for line in lines if line.startswith("s2: error: ")]
     noise = [line for line in lines if not line.startswith(("s2: error: ", "WARNING: ", "INFO: "))]
+    raw_errno = any("[Errno" in line for line in errors)  # say what happened, not its number
     if result["rc"] == 2 and len(errors) == 1 and lines[-1] == errors[0] and not noise:
+        if raw_errno:
+            return "bad exit"
         kind = "refused"
     elif result["rc"] == 0 and not errors and not noise:
         kind = "imported"

@@ -14,6 +14,7 @@ Run in the fuzz workers (they read damaged files, which could crash a C library)
 
 from __future__ import annotations
 
+import hashlib
 import re
 from pathlib import Path
 from typing import Any
@@ -111,4 +112,7 @@ def rewrite_bag(src: str, fmt: str, dst: str) -> dict[str, Any]:
             if (topic, msgtype) not in conns:
                 conns[topic, msgtype] = writer.add_connection(topic, msgtype, typestore=store)
             writer.write(conns[topic, msgtype], t, raw)
-    return {"messages": len(messages)}
+    digest = hashlib.sha256()
+    for topic, msgtype, t, raw in messages:
+        digest.update(f"{topic}\0{msgtype}\0{t}\0{len(raw)}\0".encode() + raw)
+    return {"messages": len(messages), "sha256": digest.hexdigest()}

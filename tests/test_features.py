@@ -242,3 +242,52 @@ def test_cli_features_on_a_store(
     assert main([*argv, "--models-dir", str(tiny), "--frames", "9"]) == 2
     assert "out of range" in capsys.readouterr().err
     assert main([*argv, "--models-dir", str(tiny), "--camera", "nope"]) == 2
+
+
+def test_cli_features_degenerate_inputs(tiny: Path, tmp_path: Path, run_cli) -> None:
+    """Odd frames and odd options: one line each, checked before any model runs where they can
+    be; a single frame works."""
+    from PIL import Image as PILImage
+
+    one = tmp_path / "one.png"
+    PILImage.fromarray(np.zeros((1, 1, 3), np.uint8)).save(one)
+    line = tmp_path / "line.png"
+    PILImage.fromarray(np.zeros((1, 500, 3), np.uint8)).save(line)
+    base = ["features", "--prompt", PROMPT, "--models-dir", str(tiny)]
+    rc, _, err = run_cli(*base[:1], one, *base[1:], "--out", tmp_path / "one-look.png")
+    # A 1x1 frame: a picture, or (with models whose feature maps it collapses) one line.
+    assert (rc == 0 and (tmp_path / "one-look.png").exists()) or (
+        rc == 2 and "frames of 1x1 pixels cannot be prepared" in err.strip().splitlines()[-1]
+    ), err
+    rc, _, err = run_cli(*base[:1], line, *base[1:], "--out", tmp_path / "o.png")
+    assert rc == 2 and "frames of 1x500 pixels cannot be prepared" in err.strip().splitlines()[-1]
+    assert "Traceback" not in err
+    missing = tmp_path / "no-models"
+    for extra, want in [
+        (["--out", tmp_path / "o.txt"], ".txt is not a picture format"),
+        (["--out", one], "is the input"),
+        (["--out", tmp_path / "o.png", "--box-threshold", "5"], "--box-threshold is 5.0"),
+        (["--out", tmp_path / "o.png", "--params", tmp_path], "is a folder; give the params"),
+    ]:
+        # the models folder does not exist: these must fail before any model is looked for
+        rc, _, err = run_cli("features", one, "--prompt", PROMPT, "--models-dir", missing, *extra)
+        assert rc == 2 and want in err, err
+    empty = tmp_path / "empty.zarr"
+    with StoreWriter(empty, "imported") as w:  # arrays declared, no episode: 0 frames
+        w.add_array("agentview_image", (8, 8, 3), np.uint8)
+        w.add_array("action", (2,), np.float32)
+        w.commit(schema.provenance(params={}, source={}))
+    rc, _, err = run_cli(*base[:1], empty, *base[1:], "--out", tmp_path / "o.png")
+    assert rc == 2 and "empty.zarr: has no frames to look at" in err, err
+    single = tmp_path / "single.zarr"
+    rng = np.random.default_rng(0)
+    with StoreWriter(single, "imported") as w:
+        w.write_episode(
+            {
+                "agentview_image": rng.integers(0, 256, (1, 64, 80, 3), dtype=np.uint8),
+                "action": np.zeros((1, 2), np.float32),
+            }
+        )
+        w.commit(schema.provenance(params={}, source={}))
+    rc, out, err = run_cli(*base[:1], single, *base[1:], "--out", tmp_path / "single.png")
+    assert rc == 0 and "agentview_image[0]" in out, err

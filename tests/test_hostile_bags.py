@@ -295,7 +295,9 @@ def test_damaged_bags(tmp_path: Path, fuzz_pool: Pool, fmt: str) -> None:
         tally.add(name, kind, result)
         if kind == "imported":
             done.append((name, bag, extra, out))
-    # The reference: the readable messages as a clean bag, imported with the same options.
+    # The reference: the readable messages as a clean bag, imported with the same options. A
+    # bag whose readable messages are the original's must give the original's store (imported
+    # once per option set); any other is compared with the import of its own clean rewrite.
     refs = [
         tmp_path / "ref" / str(i) / ("episode.bag" if fmt == "ros1" else "episode")
         for i in range(len(done))
@@ -305,27 +307,42 @@ def test_damaged_bags(tmp_path: Path, fuzz_pool: Pool, fmt: str) -> None:
     rewrites = fuzz_pool.map(
         [call_job("rewrite_bag", bag, fmt, r) for (_, bag, _, _), r in zip(done, refs, strict=True)]
     )
-    ref_outs = [r.parent / "ref.zarr" for r in refs]
-    ref_runs = fuzz_pool.map(
-        [
-            cli_job("import", "bags", r, o, *IMPORT, *extra)
-            for (_, _, extra, _), r, o in zip(done, refs, ref_outs, strict=True)
-        ]
-    )
-    for (name, _, _, out), rewrite, run, ref_out in zip(
-        done, rewrites, ref_runs, ref_outs, strict=True
-    ):
+    originals = {
+        (bag, tuple(extra)): out for name, bag, extra, out in done if name.endswith("original")
+    }
+    digest_of = {
+        (bag, tuple(extra)): rw["value"]["sha256"]
+        for (name, bag, extra, _), rw in zip(done, rewrites, strict=True)
+        if name.endswith("original") and not rw.get("traceback")
+    }
+    original_digests = {d: originals[k] for k, d in digest_of.items()}
+    todo = []
+    for item, rewrite, ref in zip(done, rewrites, refs, strict=True):
+        name, _, extra, out = item
         if rewrite.get("traceback"):
             tally.not_exact(
                 name, f"its readable messages cannot be rewritten: {rewrite['traceback'][-300:]}"
             )
             continue
+        same = original_digests.get(rewrite["value"]["sha256"]) if not extra else None
+        if same is not None:
+            if why := _same_store(out, same):
+                tally.not_exact(name, f"{why} (its messages are the original's)")
+            continue
+        todo.append((name, extra, out, ref))
+    ref_outs = [ref.parent / "ref.zarr" for *_, ref in todo]
+    ref_runs = fuzz_pool.map(
+        [
+            cli_job("import", "bags", ref, o, *IMPORT, *extra)
+            for (_, extra, _, ref), o in zip(todo, ref_outs, strict=True)
+        ]
+    )
+    for (name, _, out, _), run, ref_out in zip(todo, ref_runs, ref_outs, strict=True):
         if run.get("rc") != 0:
             tally.not_exact(
                 name, f"a clean bag of its messages is refused: {run.get('stderr', '')[-300:]}"
             )
-            continue
-        if why := _same_store(out, ref_out):
+        elif why := _same_store(out, ref_out):
             tally.not_exact(name, why)
     _check_reports(tally, variants, outs, results)
     tally.record()
