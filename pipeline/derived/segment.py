@@ -17,6 +17,7 @@ from pipeline.derived.common import executor_for, run_model_stage, select_camera
 from pipeline.derived.tasks import Executor, Result, SegmentTask
 from pipeline.features import SpatialSemanticEncoder, normalize_prompt, prompt_classes
 from pipeline.models.loading import absolute
+from pipeline.outputs import check_output
 from pipeline.store import Store
 
 
@@ -32,6 +33,7 @@ def build_masks(
     """Write the mask store of variant `cfg.variant` from the imported store `imported`."""
     check_prompt(cfg.prompt, f"variants.{cfg.variant}.prompt")
     prompt, classes = normalize_prompt(cfg.prompt), prompt_classes(cfg.prompt)
+    check_output(out, inputs=[imported], force=force)  # before any model loads
     store = Store(imported, "imported")
     cameras = select_cameras(store, cfg.cameras, f"variants.{cfg.variant}.cameras")
     encoder = SpatialSemanticEncoder(cfg.models, cfg.segment, None)
