@@ -86,11 +86,9 @@ class PreviewSource:
     def _imported(self, given: Path | None) -> Store | None:
         if given is not None:
             return Store(given, "imported")
-        record = (self.store.attrs.get(schema.ATTR_INPUTS) or {}).get("imported") or {}
-        where = record.get("path")
-        if where and (Path(where) / "zarr.json").is_file():
-            return Store(where, "imported")
-        return None  # previews without RGB rather than fail: masks and depth still show
+        where = self.store.input_path("imported")
+        # None: previews without RGB rather than fail; masks and depth still show.
+        return Store(where, "imported") if where is not None else None
 
     def panels(self, indices: list[int]) -> Panels:
         s, cam, kind = self.store, self.camera, self.store.kind

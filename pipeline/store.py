@@ -559,6 +559,21 @@ class Store:
             raise StoreError(f"{self.path}: has no statistics for {array} ({missing[0]})")
         return {k: self.read(v) for k, v in keys.items()}
 
+    def input_path(self, role: str) -> Path | None:
+        """Where the input store `role` (schema.ATTR_INPUTS) is now, or None when it is not here.
+
+        Stages record relative paths, relative to the project they ran in: that is the nearest
+        ancestor of this store that holds the path (data/datasets/x.zarr -> data/imported/y.zarr),
+        tried before the current folder, so a clone elsewhere or another folder's project with
+        the same layout never lends its store."""
+        record = (self.attrs.get(schema.ATTR_INPUTS) or {}).get(role) or {}
+        if not isinstance(record, dict) or not isinstance(record.get("path"), str):
+            return None
+        path = Path(record["path"])
+        tries = [path] if path.is_absolute() else [a / path for a in self.path.resolve().parents]
+        tries += [] if path.is_absolute() else [path]
+        return next((p for p in tries if (p / "zarr.json").is_file()), None)
+
     def record(self) -> dict[str, Any]:
         """What a derived store records of this one as its input (schema.ATTR_INPUTS)."""
         source = self.attrs.get(schema.ATTR_SOURCE) or {}

@@ -47,6 +47,7 @@ variants:               # a variant = a source seen through a prompt
   rice: {source: rice, prompt: "rice. bowl."}
   cereal: {source: cereal, prompt: "cereal. bowl."}
 ray: {enabled: true, address: null, actors: 1, frames_per_task: 6}
+experiments: {}         # dvc.yaml's train@/evaluate@ iterate over it: present, even if empty
 """
 ALL = {
     *(f"{s}@{n}" for s in ("import", "depth") for n in ("rice", "cereal")),

@@ -163,19 +163,11 @@ class Source:
 def imported_of(dataset: Store) -> Store:
     """The imported store a dataset was built from (its recorded input), checked to be it."""
     record = (dataset.attrs.get(schema.ATTR_INPUTS) or {}).get("imported") or {}
-    path = Path(str(record.get("path")))
-    # A relative path was relative to the project root the stages ran in: here, or an
-    # ancestor of the dataset (data/datasets/x.zarr -> data/imported/y.zarr).
-    tries = (
-        [path]
-        if path.is_absolute()
-        else [path, *(a / path for a in dataset.path.resolve().parents)]
-    )
-    found = next((p for p in tries if (p / "zarr.json").is_file()), None)
+    found = dataset.input_path("imported")
     if found is None:
         raise StoreError(
-            f"{dataset.path}: was built from the imported store {path}, which is not here; "
-            "fetch or rebuild it (dvc pull, or dvc repro)"
+            f"{dataset.path}: was built from the imported store {record.get('path')}, which is "
+            "not here; fetch or rebuild it (dvc pull, or dvc repro)"
         )
     imported = Store(found, "imported")
     sha = (imported.attrs.get(schema.ATTR_SOURCE) or {}).get("sha256")
