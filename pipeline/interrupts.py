@@ -109,6 +109,9 @@ def run_command(run: Callable[[], int], label: str, *, debug: bool) -> int:
             return status
         except S2Error as exc:
             return _fail(label, str(exc), debug)
+        except BrokenPipeError:  # `s2 inspect STORE | head`: the reader has all it wants
+            _quiet_stdout()
+            return 128 + signal.SIGPIPE
         except OSError as exc:  # e.g. an output folder without write permission
             return _fail(label, os_error_message(exc), debug)
         except KeyboardInterrupt as exc:
@@ -116,6 +119,15 @@ def run_command(run: Callable[[], int], label: str, *, debug: bool) -> int:
             name = signal.Signals(signum).name
             print(f"{label}: interrupted ({name}); no partial output is left", file=sys.stderr)
             return 128 + signum
+
+
+def _quiet_stdout() -> None:
+    """Point stdout at /dev/null, so flushing it at exit does not fail a second time."""
+    import os
+
+    with contextlib.suppress(OSError, ValueError):
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
 
 
 def _fail(label: str, message: str, debug: bool) -> int:

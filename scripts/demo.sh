@@ -19,7 +19,7 @@ mkdir -p data/raw
 [ -f weights/detector/config.json ] || s2 models tiny weights
 dvc repro
 for store in data/imported/*.zarr data/datasets/*.zarr; do
-  s2 inspect "$store" | head -n 12
+  s2 inspect "$store"
 done
 s2 variant list
 # The policies dvc repro trained: S²-Diffusion (train@s2_rice, mask + depth) and the RGB baseline
