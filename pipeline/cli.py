@@ -21,6 +21,7 @@ import numpy as np
 from pipeline import __version__
 from pipeline.cli_storage import add_storage_options, storage_options
 from pipeline.errors import S2Error
+from pipeline.samples.instances import INSTANCES, TRAINING_INSTANCES, UNSEEN_INSTANCES
 
 ATTR_WIDTH = 160  # inspect's text output cuts long attribute values to this many characters
 Groups = dict[str, Any]  # "top" -> top-level subparsers, "import"/"sample" -> their subparsers
@@ -66,16 +67,28 @@ def _register_core(groups: Groups) -> None:
     p = groups["sample"].add_parser(
         "hdf5",
         help="write a small synthetic RoboCasa-layout HDF5 file (bowl-to-bowl scooping)",
-        description="Write a synthetic RoboCasa-layout file: three 128x128 cameras, 12-D actions, "
-        "a language instruction per demo, a spoon scooping granules between two bowls. The "
-        "instances differ only in appearance (light rice, dark cereal). For demos and tests.",
+        description="Write a synthetic RoboCasa-layout file: three 128x128 cameras, each with "
+        "the ground-truth depth and class segmentation robosuite renders on request, 12-D "
+        "actions, a language instruction per demo, a scripted spoon scooping granules from the "
+        "full bowl into the empty one. The instances differ only in appearance (granules, "
+        "bowls, table): the same seed gives the same motion. For demos, tests and the "
+        "category-transfer benchmark.",
     )
     p.add_argument("out", type=Path)
-    p.add_argument("--instance", choices=["rice", "cereal"], default="rice")
+    p.add_argument(
+        "--instance",
+        choices=list(INSTANCES),
+        default="rice",
+        help="what granules, bowls and table look like (default rice; training instances: "
+        f"{', '.join(TRAINING_INSTANCES)}; unseen: {', '.join(UNSEEN_INSTANCES)})",
+    )
     p.add_argument("--demos", type=int, default=6, help="number of demos (default 6)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
-        "--frames", type=int, default=None, help="steps per demo (default: drawn between 40 and 60)"
+        "--frames",
+        type=int,
+        default=None,
+        help="steps per demo (default: the scripted expert's whole episode, 45 to 70 steps)",
     )
     p.add_argument("--compress", action="store_true", help="gzip the obs datasets")
     p.add_argument("--force", action="store_true", help="replace OUT if it exists")

@@ -14,6 +14,7 @@ from typing import Any
 from pipeline.cli_storage import add_storage_options, storage_options
 from pipeline.config import BagSourceConfig, StorageConfig, parse_section
 from pipeline.errors import SourceError
+from pipeline.samples.instances import INSTANCES
 
 Groups = dict[str, Any]
 
@@ -131,9 +132,9 @@ def register(groups: Groups) -> None:
     p.add_argument("out", type=Path, metavar="DIR", help="folder for the bags (created)")
     p.add_argument(
         "--instance",
-        choices=["rice", "cereal"],
+        choices=list(INSTANCES),
         default="rice",
-        help="granules' colour; the motion is the same (default rice)",
+        help="what granules, bowls and table look like; the motion is the same (default rice)",
     )
     p.add_argument("--episodes", type=int, default=6, help="number of episodes (default 6)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")

@@ -46,6 +46,15 @@ MASK_DTYPE = np.dtype(np.uint8)  # z_f in [0, 1], scaled to 0..255
 MASK_SCALE = 255
 # An array whose name contains one of these is never a camera's frames, whatever its shape.
 NOT_CAMERA_WORDS = ("depth", "mask", "segmentation", "spatial_semantic", "action")
+# Ground truth a simulator records beside a camera, named as robosuite names it: the imported
+# `<camera>_depth` (T, H, W) or (T, H, W, 1), distance from the camera (any unit), and
+# `<camera>_segmentation_<kind>` (T, H, W[, 1]) integer ids, whose names the source's
+# `env_args` lists under SEGMENTATION_CLASSES (kind -> {id: name}), at its top level or in
+# `env_kwargs`. The ground-truth feature provider (`segment.method`/`depth.method`:
+# ground_truth) builds mask and depth stores from them.
+SEGMENTATION_KINDS = ("class", "instance", "element")  # looked for in this order
+SEGMENTATION_CLASSES = "segmentation_classes"
+ATTR_GROUND_TRUTH = "ground_truth"  # True on stores built from ground truth, never from models
 SPATIAL_SEMANTIC_DTYPE = np.dtype(np.float16)  # dataset: (T, C, H, W), channels in [0, 1]
 CHANNELS = ("mask", "depth")  # the spatial-semantic channels, in this order
 
@@ -109,7 +118,14 @@ def camera_base(camera: str) -> str:
 
 
 def depth_key(camera: str) -> str:
+    """A depth store's array of `camera`; in an imported store, the same name is the
+    simulator's ground-truth depth (robomimic names depth observations so)."""
     return f"{camera_base(camera)}_depth"
+
+
+def segmentation_key(camera: str, kind: str) -> str:
+    """An imported store's ground-truth segmentation of `camera` (robosuite's name)."""
+    return f"{camera_base(camera)}_segmentation_{kind}"
 
 
 def mask_key(camera: str) -> str:

@@ -113,7 +113,8 @@ def test_mask_store_holds_fused_masks_and_detections(
     np.testing.assert_array_equal(mask.array(schema.mask_key(CAM))[:], stored_mask(res.mask))
     np.testing.assert_array_equal(mask.array(keys["count"])[:], res.counts)
     np.testing.assert_array_equal(mask.array(keys["labels"])[:], res.labels)
-    np.testing.assert_allclose(mask.array(keys["boxes"])[:], res.boxes)
+    # Boxes in pixels; the stage's 5-frame batches and this 14-frame one round differently.
+    np.testing.assert_allclose(mask.array(keys["boxes"])[:], res.boxes, rtol=0, atol=1e-4)
     assert mask.array(keys["boxes"]).shape == (14, 16, 4)
     assert mask.attrs["prompt"] == "rice. bowl." and mask.attrs["classes"] == ["rice", "bowl"]
     assert mask.attrs["params"]["segment"]["box_threshold"] == 0.35

@@ -53,8 +53,7 @@ def test_sample_imports_exactly(sample_h5: Path, tmp_path: Path) -> None:
         assert store.array("action").shape == (36, 12)
         env_args = json.loads(f["data"].attrs["env_args"])
     assert (
-        store.meta_strings(schema.EPISODE_INSTRUCTION)
-        == ["scoop the rice from the left bowl into the right bowl"] * 3
+        store.meta_strings(schema.EPISODE_INSTRUCTION) == ["scoop the rice into the empty bowl"] * 3
     )
     assert store.filter_keys() == {"train": [0, 1], "valid": [2]}
     assert store.attrs["source"]["env_args"] == env_args
@@ -340,14 +339,20 @@ def test_sample_is_deterministic_and_instances_differ(tmp_path: Path) -> None:
         assert fa.attrs["synthetic"]
         assert json.loads(fa["data/demo_1"].attrs["ep_meta"])["lang"].startswith("scoop the rice")
         assert fa["data/demo_1/actions"].shape == (10, 12)
+        # Each camera with the ground truth robosuite renders on request (the scene's own).
         assert sorted(fa["data/demo_1/obs"]) == [
-            "robot0_agentview_left_image",
-            "robot0_agentview_right_image",
+            *(f"robot0_agentview_left_{k}" for k in ("depth", "image", "segmentation_class")),
+            *(f"robot0_agentview_right_{k}" for k in ("depth", "image", "segmentation_class")),
             "robot0_eef_pos",
             "robot0_eef_quat",
-            "robot0_eye_in_hand_image",
+            *(f"robot0_eye_in_hand_{k}" for k in ("depth", "image", "segmentation_class")),
             "robot0_gripper_qpos",
         ]
+        seg = fa["data/demo_1/obs/robot0_eye_in_hand_segmentation_class"]
+        assert seg.dtype == np.int32 and seg.shape == (10, 128, 128, 1)
+        assert fa["data/demo_1/obs/robot0_eye_in_hand_depth"].dtype == np.float32
+        classes = json.loads(fa["data"].attrs["env_args"])["env_kwargs"]["segmentation_classes"]
+        assert classes == {"class": {"0": "table", "1": "rice", "2": "bowl", "3": "spoon"}}
 
 
 def test_robocasa_extras_are_ignored_and_obs_action_clash(tmp_path: Path) -> None:

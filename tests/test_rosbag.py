@@ -773,7 +773,9 @@ def test_sample_bags_import_like_the_scene(tmp_path):
             np.testing.assert_allclose(action[k], s.action[:6], rtol=0, atol=1e-6)
             np.testing.assert_allclose(state[k], bag_sample.joint_positions(s.eef_pos), atol=1e-5)
             diff = np.abs(images[k].astype(int) - s.images["robot0_eye_in_hand"]).mean()
-            assert diff == 0 if i % 2 == 0 else diff < 4  # odd episodes are JPEG
+            # Odd episodes are JPEG (quality 90): about 4.4 grey levels off on this scene's
+            # checked cloth and dotted bowls.
+            assert diff == 0 if i % 2 == 0 else diff < 6
     with pytest.raises(StoreError, match="not empty; pass --force"):
         bag_sample.write_sample_bags(tmp_path / "raw", "rice", episodes=1)
     assert len(bag_sample.write_sample_bags(tmp_path / "raw", "rice", 1, force=True)) == 1

@@ -103,7 +103,7 @@ def _records(
     instance: str, steps: int, seed: int, start: int, jpeg: bool, rng: np.random.Generator
 ) -> Iterator[tuple[int, str, int, dict[str, Any]]]:
     """(log time, topic, header stamp, content) for every message of one episode."""
-    frames = list(scoop_episode(instance, steps, seed))
+    frames = list(scoop_episode(instance, steps, seed, cameras=["robot0_eye_in_hand"]))
     step_ns = round(_NS / FPS)
     end = start + steps * step_ns
     pos = np.stack([f.eef_pos for f in frames]).astype(np.float64)

@@ -1,7 +1,8 @@
 """Camera-like frames for benchmarks and tests: the sample scene, textured and noisy.
 
-The sample scene (pipeline.samples.scene) is drawn in flat colours, which any compressor shrinks
-several times over; a real camera's frames are textured and noisy, and compress far less. Every
+The sample scene (pipeline.samples.scene) is drawn noise-free, with smooth textures, which any
+compressor shrinks several times over; a real camera's frames are grainy and noisy, and compress
+far less. Every
 storage and import benchmark measures on these instead: a static per-camera texture (fine grain
 of a few grey levels, what a table, a bowl and a spoon show at close range) plus fresh Gaussian
 sensor noise in every frame (sigma NOISE_SIGMA grey levels, an indoor camera's).
@@ -61,7 +62,7 @@ def camera_frames(n: int, seed: int = 0) -> np.ndarray:
     camera = Camera(WIDE, seed)
     out = np.empty((n, h, w, 3), np.uint8)
     top = (w - h) // 2
-    for i, step in enumerate(scoop_episode("rice", n, seed=seed, size=w // 4)):
+    for i, step in enumerate(scoop_episode("rice", n, seed, w // 4, [CAMERAS[2]])):
         big = cv2.resize(step.images[CAMERAS[2]], (w, w), interpolation=cv2.INTER_LINEAR)
         out[i] = camera(big[top : top + h])
     return out

@@ -8,14 +8,17 @@ code). One of two h5py users, with the importer.
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import h5py
 import numpy as np
 
+from pipeline import schema
 from pipeline.errors import SourceError, StoreError
 from pipeline.samples import scene
+from pipeline.samples.instances import INSTANCES
 
 
 def write_sample_hdf5(
@@ -25,24 +28,34 @@ def write_sample_hdf5(
     demos: int = 6,
     seed: int = 0,
     frames: int | None = None,
+    cameras: Sequence[str] = scene.CAMERAS,
+    size: int = 128,
+    ground_truth: bool = True,
     compress: bool = False,
     force: bool = False,
 ) -> Path:
     """Write a synthetic RoboCasa-layout file of bowl-to-bowl scooping (see pipeline.samples.scene).
 
-    Layout as RoboCasa's: three 128x128 cameras under obs/, eef pose and gripper low-dim keys,
-    12-D actions, `ep_meta` JSON with `lang` per demo, `env_args`, and train/valid filter keys.
+    Layout as RoboCasa's: three 128x128 cameras under obs/ (`cameras`, `size`), eef pose and
+    gripper low-dim keys, 12-D actions, `ep_meta` JSON with `lang` per demo, `env_args`, and
+    train/valid filter keys. With `ground_truth`, each camera also gets what robosuite renders
+    on request: `<camera>_depth` (T, H, W, 1) float32 metres from the camera and
+    `<camera>_segmentation_class` (T, H, W, 1) int32 class ids, whose names are in
+    `env_args["env_kwargs"]["segmentation_classes"]["class"]`. Demo i is the expert's episode
+    `seed * 1000 + i`: its full length (`frames` None) or exactly `frames` steps.
     Written to a temporary sibling and renamed, so an interrupted run leaves nothing behind.
     """
     out = Path(out)
     if demos < 1:
         raise SourceError(f"{out}: --demos must be at least 1")
+    if instance not in INSTANCES:
+        raise SourceError(f"{out}: unknown instance {instance!r} (known: {', '.join(INSTANCES)})")
     if out.exists() and not force:
         raise StoreError(f"{out}: already exists; pass --force to replace it")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.partial")
-    rng = np.random.default_rng(seed)
     opts: dict[str, Any] = {"compression": "gzip", "compression_opts": 4} if compress else {}
+    inst = INSTANCES[instance]
     try:
         with h5py.File(tmp, "w") as f:
             f.attrs["synthetic"] = True
@@ -50,44 +63,21 @@ def write_sample_hdf5(
                 f"s2-pipeline synthetic {instance} scooping sample (not real data)"
             )
             data = f.create_group("data")
-            env_args = {
-                "env_name": "ScoopBowlToBowl",
-                "type": 1,
-                "env_kwargs": {"instance": instance},
-            }
-            data.attrs["env_args"] = json.dumps(env_args)
+            data.attrs["env_args"] = json.dumps(env_args(instance, cameras, size, ground_truth))
             names = []
             total = 0
             for i in range(demos):
-                n = int(frames) if frames else int(rng.integers(40, 61))
-                steps = list(scene.scoop_episode(instance, n, seed=seed * 1000 + i))
+                steps = list(scene.scoop_episode(instance, frames, seed * 1000 + i, size, cameras))
+                n = len(steps)
                 name = f"demo_{i + 1}"
                 names.append(name)
                 demo = data.create_group(name)
                 demo.attrs["num_samples"] = n
-                demo.attrs["ep_meta"] = json.dumps(
-                    {"lang": scene.INSTRUCTIONS[instance], "instance": instance}
-                )
-                for cam in scene.CAMERAS:
-                    img = np.stack([s.images[cam] for s in steps])
-                    demo.create_dataset(
-                        f"obs/{cam}_image",
-                        data=img,
-                        chunks=(1, *img.shape[1:]) if compress else None,
-                        **opts,
-                    )
-                demo.create_dataset(
-                    "obs/robot0_eef_pos",
-                    data=np.stack([s.eef_pos for s in steps]).astype(np.float64),
-                )
-                demo.create_dataset(
-                    "obs/robot0_eef_quat",
-                    data=np.stack([s.eef_quat for s in steps]).astype(np.float64),
-                )
-                demo.create_dataset(
-                    "obs/robot0_gripper_qpos",
-                    data=np.stack([s.gripper_qpos for s in steps]).astype(np.float64),
-                )
+                demo.attrs["ep_meta"] = json.dumps({"lang": inst.instruction, "instance": instance})
+                obs = _observations(steps, cameras, ground_truth)
+                for key, value in obs.items():
+                    chunks = (1, *value.shape[1:]) if compress and value.ndim > 2 else None
+                    demo.create_dataset(f"obs/{key}", data=value, chunks=chunks, **opts)
                 demo.create_dataset(
                     "actions", data=np.stack([s.action for s in steps]).astype(np.float64)
                 )
@@ -102,3 +92,40 @@ def write_sample_hdf5(
     finally:
         tmp.unlink(missing_ok=True)
     return out
+
+
+def env_args(
+    instance: str, cameras: Sequence[str], size: int, ground_truth: bool
+) -> dict[str, Any]:
+    """robosuite-style `env_args`: the cameras rendered and, with ground truth, the names of
+    the segmentation classes (id -> name, JSON keys are strings)."""
+    kwargs: dict[str, Any] = {
+        "instance": instance,
+        "camera_names": list(cameras),
+        "camera_heights": size,
+        "camera_widths": size,
+        "camera_depths": ground_truth,
+        "camera_segmentations": "class" if ground_truth else None,
+    }
+    if ground_truth:
+        names = scene.class_names(instance)
+        kwargs[schema.SEGMENTATION_CLASSES] = {"class": {str(k): v for k, v in names.items()}}
+        kwargs["camera_depth_units"] = "m"
+    return {"env_name": "ScoopBowlToBowl", "type": 1, "env_kwargs": kwargs}
+
+
+def _observations(
+    steps: list[scene.Step], cameras: Sequence[str], ground_truth: bool
+) -> dict[str, np.ndarray]:
+    obs: dict[str, np.ndarray] = {}
+    for cam in cameras:
+        obs[f"{cam}_image"] = np.stack([s.frame.images[cam] for s in steps])
+        if ground_truth:
+            obs[f"{cam}_depth"] = np.stack([s.frame.depth[cam] for s in steps])[..., None]
+            obs[f"{cam}_segmentation_class"] = np.stack([s.frame.segmentation[cam] for s in steps])[
+                ..., None
+            ].astype(np.int32)
+    obs["robot0_eef_pos"] = np.stack([s.eef_pos for s in steps]).astype(np.float64)
+    obs["robot0_eef_quat"] = np.stack([s.eef_quat for s in steps]).astype(np.float64)
+    obs["robot0_gripper_qpos"] = np.stack([s.gripper_qpos for s in steps]).astype(np.float64)
+    return obs
