@@ -39,6 +39,16 @@ def _common(p: argparse.ArgumentParser, *, models: bool = True) -> None:
     p.add_argument("--force", action="store_true", help="replace OUT if it exists")
 
 
+def _method(p: argparse.ArgumentParser, section: str) -> None:
+    p.add_argument(
+        "--method",
+        choices=["models", "ground_truth"],
+        help=f"override {section}.method: ground_truth takes the source's own "
+        f"{'depth maps' if section == 'depth' else 'segmentation'} (a simulator's) instead "
+        "of running models",
+    )
+
+
 def register(groups: Groups) -> None:
     top = groups["top"]
     p = top.add_parser(
@@ -50,6 +60,7 @@ def register(groups: Groups) -> None:
     )
     p.add_argument("imported", type=Path, help="an imported store")
     p.add_argument("out", type=Path, help="the output depth store")
+    _method(p, "depth")
     _common(p)
     p.set_defaults(func=_cmd_depth)
 
@@ -69,6 +80,7 @@ def register(groups: Groups) -> None:
     )
     p.add_argument("--box-threshold", type=float, help="override segment.box_threshold")
     p.add_argument("--text-threshold", type=float, help="override segment.text_threshold")
+    _method(p, "segment")
     _common(p)
     p.set_defaults(func=_cmd_segment)
 
@@ -157,7 +169,13 @@ def _executor(args: argparse.Namespace) -> Any:
 def _cmd_depth(args: argparse.Namespace) -> int:
     from pipeline.derived.depth import build_depth
 
-    cfg = config.depth_stage(_params(args))
+    params = _params(args)
+    if args.method is not None:
+        depth = {**config.to_dict(params.depth), "method": args.method}
+        params = dataclasses.replace(
+            params, depth=config.parse_section(config.DepthConfig, depth, "options")
+        )
+    cfg = config.depth_stage(params)
     report = build_depth(
         cfg, args.imported, args.out, executor=_executor(args), force=args.force, progress=True
     )
@@ -171,7 +189,11 @@ def _cmd_segment(args: argparse.Namespace) -> int:
     params = _params(args)
     overrides = {
         k: v
-        for k, v in (("box_threshold", args.box_threshold), ("text_threshold", args.text_threshold))
+        for k, v in (
+            ("box_threshold", args.box_threshold),
+            ("text_threshold", args.text_threshold),
+            ("method", args.method),
+        )
         if v is not None
     }
     segment = config.parse_section(

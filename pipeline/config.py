@@ -130,14 +130,20 @@ class BagSourceConfig:
 SourceConfig = Hdf5SourceConfig | BagSourceConfig
 
 
+FeatureMethod = Literal["models", "ground_truth"]
+
+
 @dataclass(frozen=True)
 class DepthConfig:
     """Depth-Anything-V2: relative disparity, resized to the frame, normalised into [0, 1].
 
     Normalisation is a robust min-max: the `low`/`high` quantiles of a frame (or of an episode)
     map to 0 and 1, values beyond them are clipped; `low: 0, high: 1` is plain min-max.
+    `method: ground_truth` takes the disparity from the source's own depth maps instead (a
+    simulator's `<camera>_depth`, see `pipeline.ground_truth`), normalised the same way.
     """
 
+    method: FeatureMethod = "models"
     normalize: Literal["frame", "episode"] = "frame"
     low: float = field(default=0.02, metadata={"range": (0.0, 1.0)})
     high: float = field(default=0.98, metadata={"range": (0.0, 1.0)})
@@ -153,8 +159,12 @@ class SegmentConfig:
     thresholded at logit 0; `prob` fuses their sigmoid probabilities. The `max_detections`
     highest-scoring boxes per frame are kept (and stored, padded to that K).
     `detector_size` is Grounding DINO's shortest image edge (None: the processor's, 800).
+    `method: ground_truth` takes the prompt classes' pixels from the source's own segmentation
+    (a simulator's `<camera>_segmentation_<kind>`, see `pipeline.ground_truth`) instead of
+    running the models; the thresholds and `fuse_mode` then do not apply.
     """
 
+    method: FeatureMethod = "models"
     box_threshold: float = field(default=0.35, metadata={"range": (0.0, 1.0)})
     text_threshold: float = field(default=0.25, metadata={"range": (0.0, 1.0)})
     fuse: Literal["max"] = "max"

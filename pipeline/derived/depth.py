@@ -12,7 +12,7 @@ from pathlib import Path
 
 from pipeline import schema
 from pipeline.config import DepthStage, to_dict
-from pipeline.derived import StageReport
+from pipeline.derived import StageReport, ground_truth
 from pipeline.derived.common import executor_for, run_model_stage, select_cameras
 from pipeline.derived.tasks import DepthTask, Executor, finish_depth
 from pipeline.features import SpatialSemanticEncoder
@@ -30,6 +30,8 @@ def build_depth(
     progress: bool = False,
 ) -> StageReport:
     """Write the depth store of the imported store `imported` at `out`."""
+    if cfg.depth.method == "ground_truth":  # the source's own depth maps, no model
+        return ground_truth.build_depth(cfg, imported, out, force=force, progress=progress)
     store = Store(imported, "imported")
     cameras = select_cameras(store, None, "depth")
     encoder = SpatialSemanticEncoder(cfg.models, None, cfg.depth)

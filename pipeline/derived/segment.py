@@ -12,7 +12,7 @@ from pathlib import Path
 
 from pipeline import schema
 from pipeline.config import SegmentStage, check_prompt, to_dict
-from pipeline.derived import StageReport
+from pipeline.derived import StageReport, ground_truth
 from pipeline.derived.common import executor_for, run_model_stage, select_cameras
 from pipeline.derived.tasks import Executor, Result, SegmentTask
 from pipeline.features import SpatialSemanticEncoder, normalize_prompt, prompt_classes
@@ -30,6 +30,8 @@ def build_masks(
     progress: bool = False,
 ) -> StageReport:
     """Write the mask store of variant `cfg.variant` from the imported store `imported`."""
+    if cfg.segment.method == "ground_truth":  # the source's own segmentation, no model
+        return ground_truth.build_masks(cfg, imported, out, force=force, progress=progress)
     check_prompt(cfg.prompt, f"variants.{cfg.variant}.prompt")
     prompt, classes = normalize_prompt(cfg.prompt), prompt_classes(cfg.prompt)
     store = Store(imported, "imported")
