@@ -30,7 +30,10 @@ from pipeline.ground_truth import GroundTruthEncoder, class_ids, recorded_class_
 from pipeline.store import Store, StoreWriter
 
 METHOD = "ground_truth"
-HOW = "record it (robosuite: camera_depths / camera_segmentations), or use {key}: models"
+HOW = (
+    "records it ({sim}) and an import that keeps it (a `lowdim` list must name it), or "
+    "{key}: models"
+)
 
 
 def _env_args(store: Store) -> Any:
@@ -54,7 +57,8 @@ def depth_array(store: Store, camera: str) -> str:
     if key not in store.data_keys():
         raise StoreError(
             f"{store.path}: no ground-truth depth data/{key} for camera {camera}; "
-            f"depth.method: ground_truth needs a source that {HOW.format(key='depth.method')}"
+            "depth.method: ground_truth needs a source that "
+            + HOW.format(key="depth.method", sim="robosuite: camera_depths")
         )
     _check_map(store, key, camera)
     return key
@@ -84,7 +88,7 @@ def segmentation_array(store: Store, camera: str) -> tuple[str, str, dict[int, s
     raise StoreError(
         f"{store.path}: no ground-truth segmentation data/{base}_segmentation_<kind> for camera "
         f"{camera}; segment.method: ground_truth needs a source that "
-        f"{HOW.format(key='segment.method')}"
+        f"{HOW.format(key='segment.method', sim='robosuite: camera_segmentations')}"
     )
 
 
