@@ -56,6 +56,7 @@ BOWL_INNER, BOWL_OUTER = 0.05, 0.062  # interior and rim radii
 RIM_Z = 0.035
 FLOOR_Z = (0.008, 0.030)  # interior height at the centre and at the inner radius
 GRAIN_LIFT = 0.006  # a grain's top above what it lies on
+MOUND = 0.016  # a heap in a bowl is this much higher at the bowl's centre
 N_GRAINS = 40
 HEAP_RADIUS = 0.026
 SPOON_CUP = (0.016, 0.012)  # half-axes of the spoon's cup (x, y)
@@ -68,9 +69,9 @@ WORKSPACE = np.array([[-0.24, -0.16, 0.0], [0.24, 0.20, 0.25]])
 MAX_SPEED = 0.5  # m/s per axis: actions are clipped to it
 
 # The task's rules.
-SCOOP_Z, SCOOP_RADIUS = 0.03, 0.03  # below SCOOP_Z in a bowl, grains within the radius are taken
-CARRY_Z = 0.09  # a loaded spoon lifted above this carries its grains ...
-POUR_Z = 0.07  # ... until it is lowered below this, where they pour out
+SCOOP_Z, SCOOP_RADIUS = 0.045, 0.03  # below SCOOP_Z in a bowl, grains within the radius are taken
+CARRY_Z = 0.095  # a loaded spoon lifted above this carries its grains ...
+POUR_Z = 0.08  # ... until it is lowered below this, where they pour out
 SUCCESS_FRACTION = 0.5  # success: more than this fraction in the bowl that was empty
 MAX_STEPS = 120  # closed-loop step limit (the expert needs 45 to 75)
 
@@ -136,10 +137,17 @@ def surface(state: State, xy: np.ndarray) -> float:
 
 
 def grain_height(state: State, i: int) -> float:
-    """Height of grain i's top, where it lies (on the spoon: the tip's height)."""
-    if state.where[i] == ON_SPOON:
+    """Height of grain i's top, where it lies: on the spoon, the tip's height; in a bowl, on a
+    mound that rises towards the bowl's centre (a heap seen in depth); on the table, flat."""
+    where = int(state.where[i])
+    if where == ON_SPOON:
         return float(state.spoon[2]) + GRAIN_LIFT
-    return surface(state, state.grains[i]) + GRAIN_LIFT
+    xy = state.grains[i]
+    z = surface(state, xy) + GRAIN_LIFT
+    if where in IN_BOWL:
+        r = float(np.hypot(*(xy - state.bowls[where])))
+        z += MOUND * max(0.0, 1.0 - (r / HEAP_RADIUS) ** 2)
+    return z
 
 
 def step_state(state: State, action: np.ndarray) -> None:
