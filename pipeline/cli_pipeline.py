@@ -36,7 +36,11 @@ def _common(p: argparse.ArgumentParser, *, models: bool = True) -> None:
         p.add_argument(
             "--local", action="store_true", help="run the models in this process, not on Ray"
         )
-    p.add_argument("--force", action="store_true", help="replace OUT if it exists")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace OUT if it is a store s2-pipeline wrote (anything else is refused)",
+    )
 
 
 def _method(p: argparse.ArgumentParser, section: str) -> None:

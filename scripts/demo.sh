@@ -19,9 +19,12 @@ mkdir -p data/raw
 [ -f weights/detector/config.json ] || s2 models tiny weights
 dvc repro
 for store in data/imported/*.zarr data/datasets/*.zarr; do
-  s2 inspect "$store" | head -n 12
+  s2 inspect "$store"
 done
 s2 variant list
+# The policies dvc repro trained: S²-Diffusion (train@s2_rice, mask + depth) and the RGB baseline
+# (train@rgb_rice), evaluated offline on held-out rice episodes and on cereal; side by side:
+dvc metrics show
 mkdir -p previews
 for dataset in data/datasets/*.zarr; do
   s2 preview "$dataset" --out "previews/$(basename "$dataset" .zarr).png"

@@ -22,6 +22,7 @@ from pipeline.config import AssembleStage
 from pipeline.derived import StageReport
 from pipeline.errors import StoreError
 from pipeline.features import normalize_prompt
+from pipeline.outputs import check_output
 from pipeline.store import Store, StoreWriter
 
 
@@ -54,6 +55,7 @@ def build_dataset(
     progress: bool = False,
 ) -> StageReport:
     """Write variant `cfg.variant`'s dataset from its imported, depth and mask stores."""
+    check_output(out, inputs=[imported, depth, mask], force=force)
     src, dep, msk = Store(imported, "imported"), Store(depth, "depth"), Store(mask, "mask")
     _check_same_episodes(src, [dep, msk])
     if msk.attrs.get("prompt") != normalize_prompt(cfg.prompt):
@@ -72,7 +74,7 @@ def build_dataset(
     bar = tqdm(
         total=src.n_frames, desc=f"assemble {cfg.variant}", unit="frame", disable=not progress
     )
-    with StoreWriter(out, "dataset", force=force) as writer:
+    with StoreWriter(out, "dataset", force=force, inputs=[imported, depth, mask]) as writer:
         for i in range(src.n_episodes):
             rows = src.episode(i, lowdim)
             m = msk.episode(i, [schema.mask_key(c) for c in cameras])

@@ -17,6 +17,7 @@ from pipeline.derived.common import executor_for, run_model_stage, select_camera
 from pipeline.derived.tasks import DepthTask, Executor, finish_depth
 from pipeline.features import SpatialSemanticEncoder
 from pipeline.models.loading import absolute
+from pipeline.outputs import check_output
 from pipeline.store import Store
 
 
@@ -30,6 +31,7 @@ def build_depth(
     progress: bool = False,
 ) -> StageReport:
     """Write the depth store of the imported store `imported` at `out`."""
+    check_output(out, inputs=[imported], force=force)  # before any model loads
     if cfg.depth.method == "ground_truth":  # the source's own depth maps, no model
         return ground_truth.build_depth(cfg, imported, out, force=force, progress=progress)
     store = Store(imported, "imported")

@@ -16,9 +16,12 @@ import h5py
 import numpy as np
 
 from pipeline import schema
-from pipeline.errors import SourceError, StoreError
+from pipeline.errors import SourceError
+from pipeline.outputs import claim_output
 from pipeline.samples import scene
 from pipeline.samples.instances import INSTANCES
+
+DESCRIPTION = "s2-pipeline synthetic"
 
 
 def write_sample_hdf5(
@@ -50,18 +53,13 @@ def write_sample_hdf5(
         raise SourceError(f"{out}: --demos must be at least 1")
     if instance not in INSTANCES:
         raise SourceError(f"{out}: unknown instance {instance!r} (known: {', '.join(INSTANCES)})")
-    if out.exists() and not force:
-        raise StoreError(f"{out}: already exists; pass --force to replace it")
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.partial")
     opts: dict[str, Any] = {"compression": "gzip", "compression_opts": 4} if compress else {}
     inst = INSTANCES[instance]
-    try:
-        with h5py.File(tmp, "w") as f:
+    with claim_output(out, force=force, owned=is_sample_hdf5, what="sample file") as claim:
+        with h5py.File(claim.tmp, "w") as f:
             f.attrs["synthetic"] = True
-            f.attrs["description"] = (
-                f"s2-pipeline synthetic {instance} scooping sample (not real data)"
-            )
+            f.attrs["description"] = f"{DESCRIPTION} {instance} scooping sample (not real data)"
             data = f.create_group("data")
             data.attrs["env_args"] = json.dumps(env_args(instance, cameras, size, ground_truth))
             names = []
@@ -88,9 +86,7 @@ def write_sample_hdf5(
             n_valid = max(1, demos // 5) if demos > 1 else 0
             f.create_dataset("mask/train", data=np.array(names[: demos - n_valid], dtype="S"))
             f.create_dataset("mask/valid", data=np.array(names[demos - n_valid :], dtype="S"))
-        tmp.replace(out)
-    finally:
-        tmp.unlink(missing_ok=True)
+        claim.commit()
     return out
 
 
@@ -129,3 +125,13 @@ def _observations(
     obs["robot0_eef_quat"] = np.stack([s.eef_quat for s in steps]).astype(np.float64)
     obs["robot0_gripper_qpos"] = np.stack([s.gripper_qpos for s in steps]).astype(np.float64)
     return obs
+
+
+def is_sample_hdf5(path: Path) -> bool:
+    """A file this writer wrote (what `--force` may replace): its attributes say so."""
+    try:
+        with h5py.File(path, "r") as f:
+            text = f.attrs.get("description", "")
+            return bool(f.attrs.get("synthetic")) and str(text).startswith(DESCRIPTION)
+    except Exception:  # not HDF5, unreadable, damaged: not ours to replace
+        return False
