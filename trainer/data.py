@@ -219,7 +219,13 @@ def open_source(
         key = schema.spatial_semantic_key(cam)
         channels = [list(schema.CHANNELS).index(c) for c in obs]
     else:
-        have = [k for k in store.data_keys() if k not in cameras and k != "action"]
+        # Vectors only, as assemble keeps them: a simulator's per-frame maps (ground-truth
+        # depth, segmentation) are not low-dim observations.
+        have = [
+            k
+            for k in store.data_keys()
+            if k not in cameras and k != "action" and store.array(k).ndim <= 2
+        ]
         key, channels = cam, None
     keys = list(have if lowdim is None else lowdim)
     if missing := [k for k in keys if k not in have]:
