@@ -45,6 +45,9 @@ def test_sample_imports_exactly(sample_h5: Path, tmp_path: Path) -> None:
             if key.endswith("_image"):
                 assert got.dtype == np.uint8
                 np.testing.assert_array_equal(got, want)
+            elif key.endswith("_segmentation_class"):  # ground-truth class ids stay integers
+                assert got.dtype == np.int32 and got.shape == (36, 128, 128, 1)
+                np.testing.assert_array_equal(got, want)
             else:
                 assert got.dtype == np.float32
                 np.testing.assert_array_equal(got, want.astype(np.float32))

@@ -27,6 +27,7 @@ from pipeline.derived.common import select_cameras
 from pipeline.errors import StoreError
 from pipeline.features import normalize_prompt, prompt_classes, stored_depth, stored_mask
 from pipeline.ground_truth import GroundTruthEncoder, class_ids, recorded_class_names
+from pipeline.outputs import check_output
 from pipeline.store import Store, StoreWriter
 
 METHOD = "ground_truth"
@@ -109,6 +110,7 @@ def build_depth(
     cfg: DepthStage, imported: Path, out: Path, *, force: bool = False, progress: bool = False
 ) -> StageReport:
     """The depth store of `imported` from its own depth maps, normalised as `depth.*` says."""
+    check_output(out, inputs=[imported], force=force)
     store = Store(imported, "imported")
     cameras = select_cameras(store, None, "depth")
     keys = {cam: depth_array(store, cam) for cam in cameras}
@@ -137,6 +139,7 @@ def build_masks(
     classes' pixels, fused by max, with one box per class present."""
     check_prompt(cfg.prompt, f"variants.{cfg.variant}.prompt")
     prompt, classes = normalize_prompt(cfg.prompt), prompt_classes(cfg.prompt)
+    check_output(out, inputs=[imported], force=force)
     store = Store(imported, "imported")
     cameras = select_cameras(store, cfg.cameras, f"variants.{cfg.variant}.cameras")
     found = {cam: segmentation_array(store, cam) for cam in cameras}

@@ -1,0 +1,163 @@
+"""The closed-loop task (`trainer.sim`): recorded and closed-loop frames agree pixel for pixel,
+a policy's closed-loop observations are its dataset's rows, the trainer runs on ground-truth
+datasets, and batched rollouts are deterministic."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline import schema
+from pipeline.config import (
+    AssembleStage,
+    ExperimentConfig,
+    depth_stage,
+    parse_params,
+    parse_section,
+    segment_stage,
+)
+from pipeline.derived.assemble import build_dataset
+from pipeline.derived.depth import build_depth
+from pipeline.derived.segment import build_masks
+from pipeline.samples.hdf5 import write_sample_hdf5
+from pipeline.sources.hdf5 import import_hdf5
+from pipeline.store import Store
+from trainer.data import load_experiment
+from trainer.policy import S2Policy
+from trainer.sim import Observer, ScoopEnv, instance_prompt, rollouts
+from trainer.train import train
+
+CAM = "robot0_agentview_left"
+SIZE = 32
+
+
+@pytest.fixture(scope="module")
+def gt_dataset(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Four expert demos of rice (episodes 0..3), one camera at 32 px, ground-truth features."""
+    root = tmp_path_factory.mktemp("sim")
+    write_sample_hdf5(root / "rice.hdf5", demos=4, seed=0, cameras=[CAM], size=SIZE)
+    import_hdf5(root / "rice.hdf5", root / "rice.zarr")
+    params = parse_params(
+        {
+            "sources": {"rice": {"kind": "hdf5", "path": "x"}},
+            "variants": {"rice": {"source": "rice", "prompt": "rice. bowl."}},
+            "depth": {"method": "ground_truth"},
+            "segment": {"method": "ground_truth"},
+        }
+    )
+    build_depth(depth_stage(params), root / "rice.zarr", root / "d.zarr")
+    build_masks(segment_stage(params, "rice"), root / "rice.zarr", root / "m.zarr")
+    cfg = AssembleStage("rice", "rice. bowl.", None)
+    build_dataset(cfg, root / "rice.zarr", root / "d.zarr", root / "m.zarr", root / "ds.zarr")
+    return {"imported": root / "rice.zarr", "dataset": root / "ds.zarr", "root": root}
+
+
+def test_recorded_and_closed_loop_frames_agree_pixel_for_pixel(gt_dataset: dict[str, Path]):
+    store = Store(gt_dataset["imported"])
+    for episode in (0, 3):
+        rows = store.episode(
+            episode,
+            [
+                f"{CAM}_image",
+                f"{CAM}_depth",
+                f"{CAM}_segmentation_class",
+                "action",
+                "robot0_eef_pos",
+            ],
+        )
+        env = ScoopEnv([CAM], SIZE)
+        frame = env.reset(episode, "rice")  # demo i of seed 0 is the expert's episode i
+        for t, action in enumerate(rows["action"]):
+            np.testing.assert_array_equal(frame.images[CAM], rows[f"{CAM}_image"][t])
+            np.testing.assert_array_equal(frame.depth[CAM], rows[f"{CAM}_depth"][t, ..., 0])
+            np.testing.assert_array_equal(
+                frame.segmentation[CAM], rows[f"{CAM}_segmentation_class"][t, ..., 0]
+            )
+            np.testing.assert_array_equal(
+                env.proprioception()["robot0_eef_pos"], rows["robot0_eef_pos"][t]
+            )
+            frame = env.step(action)
+        assert env.success and env.in_target() > 0.5
+    with pytest.raises(RuntimeError, match="call reset"):
+        ScoopEnv().render()
+
+
+def _policy(dataset: Path, out: Path, obs: list[str], steps: int = 2) -> S2Policy:
+    torch.set_num_threads(1)
+    cfg = parse_section(
+        ExperimentConfig,
+        {
+            "variant": "rice",
+            "obs": obs,
+            "camera": f"{CAM}_image",
+            "lowdim": ["robot0_eef_pos"],
+            "steps": steps,
+            "batch_size": 4,
+            "warmup_steps": 1,
+            "down_dims": [16, 32],
+            "inference_steps": 2,
+            "val_ratio": 0.25,
+        },
+        "test",
+    )
+    data = load_experiment(cfg, dataset=dataset, name="t")
+    train(cfg, data, out, name="t")
+    return S2Policy.load(out, features=False)
+
+
+def test_observations_in_closed_loop_are_the_datasets_rows(
+    gt_dataset: dict[str, Path], tmp_path: Path
+) -> None:
+    """The trainer runs on a ground-truth dataset as on a model-built one, and the simulator
+    shows the policy what that dataset holds for the same step, bit for bit."""
+    policy = _policy(gt_dataset["dataset"], tmp_path / "s2", ["mask", "depth"])
+    ds = Store(gt_dataset["dataset"])
+    z = ds.array(schema.spatial_semantic_key(f"{CAM}_image"))[ds.episode_slice(1)]
+    actions = ds.array("action")[ds.episode_slice(1)]
+    observe = Observer(policy, "rice")
+    assert observe.prompt == "rice. bowl."
+    env = ScoopEnv([CAM], SIZE)
+    frame = env.reset(1, "rice")
+    for t, action in enumerate(actions):
+        got = observe(frame)
+        assert got.dtype == np.float16
+        np.testing.assert_array_equal(got, z[t])
+        frame = env.step(action)
+    depth_only = _policy(gt_dataset["dataset"], tmp_path / "d", ["depth"])
+    env.reset(1, "rice")
+    np.testing.assert_array_equal(Observer(depth_only, "rice")(env.render()), z[0, [1]])
+    rgb = _policy(gt_dataset["dataset"], tmp_path / "rgb", ["rgb"])
+    frame = env.reset(1, "rice")
+    np.testing.assert_array_equal(Observer(rgb, "rice")(frame), frame.images[CAM])
+
+
+def test_rollouts_are_batched_and_deterministic(
+    gt_dataset: dict[str, Path], tmp_path: Path
+) -> None:
+    policy = _policy(gt_dataset["dataset"], tmp_path / "s2", ["mask", "depth"])
+    seeds = [100, 101, 102]
+    a = rollouts(policy, "cereal", seeds, size=SIZE, max_steps=20)
+    b = rollouts(policy, "cereal", seeds, size=SIZE, max_steps=20)
+    assert a == b and [r.seed for r in a] == seeds
+    assert all(r.steps == 20 and not r.success for r in a)  # two training steps: no skill
+    calls: list[int] = []
+    act = policy.act
+
+    def counting(images: torch.Tensor, lowdim: torch.Tensor) -> Any:
+        calls.append(len(images))
+        return act(images, lowdim)
+
+    policy.act = counting  # type: ignore[method-assign]
+    rollouts(policy, "rice", seeds, size=SIZE, max_steps=20)
+    # Every call takes all three episodes; 20 steps at 8 actions a call: 3 calls.
+    assert calls == [3, 3, 3]
+
+
+def test_instance_prompt_names_each_instances_granules() -> None:
+    assert instance_prompt("cereal", "rice. bowl.") == "cereal. bowl."
+    assert instance_prompt("coffee", "rice. bowl.") == "coffee beans. bowl."
+    assert instance_prompt("rice", "bowl. spoon.") == "bowl. spoon."
