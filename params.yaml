@@ -59,7 +59,7 @@ experiments:
     kernel_size: 5
     n_groups: 8
     step_embed_dim: 128
-    image_size: [32, 32]        # frames resized to [H, W]; null: as stored (128x128 here)
+    image_size: [40, 40]        # [H, W] (null: as stored, 128x128 here); the crop needs >= 33 px
     crop: 0.9                   # random crops of 0.9 x the side in training, centred after
     pool: keypoints             # image features: spatial-softmax keypoints, or avg
     inference_steps: 16         # DDIM steps when sampling
@@ -83,7 +83,7 @@ experiments:
     kernel_size: 5
     n_groups: 8
     step_embed_dim: 128
-    image_size: [32, 32]        # frames resized to [H, W]; null: as stored (128x128 here)
+    image_size: [40, 40]        # [H, W] (null: as stored, 128x128 here); the crop needs >= 33 px
     crop: 0.9                   # random crops of 0.9 x the side in training, centred after
     pool: keypoints             # image features: spatial-softmax keypoints, or avg
     inference_steps: 16         # DDIM steps when sampling

@@ -37,6 +37,7 @@ import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
+import dataclasses
 from dataclasses import asdict, dataclass
 from multiprocessing import get_context
 from pathlib import Path
@@ -134,6 +135,8 @@ def build_dataset(
 
     raw, imported = work / f"raw/{variant}.hdf5", work / f"imported/{variant}.zarr"
     out = work / f"datasets/{variant}.zarr"
+    for folder in ("raw", "imported", "datasets", f"features/{variant}"):
+        (work / folder).mkdir(parents=True, exist_ok=True)
     write_sample_hdf5(
         raw, instance=instance, demos=demos, seed=seed, cameras=[CAMERA], size=size.image,
         force=True,
@@ -294,8 +297,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workdir", type=Path, default=Path("data/benchmarks/transfer"))
     ap.add_argument("--out", type=Path, help="metrics JSON (default WORKDIR/metrics.json)")
     ap.add_argument("--jobs", type=int, default=2, help="policies trained at once (processes)")
+    ap.add_argument("--image", type=int, help="override: rendered frame side, px")
+    ap.add_argument("--steps", type=int, help="override: training steps")
+    ap.add_argument("--demos", type=int, help="override: training demonstrations")
+    ap.add_argument("--episodes", type=int, help="override: closed-loop episodes per instance")
+    ap.add_argument(
+        "--policies", nargs="+", choices=list(POLICIES), default=list(POLICIES),
+        help="which policies to train (all four by default)",
+    )  # fmt: skip
     args = ap.parse_args(argv)
     size = QUICK if args.quick else FULL
+    overrides = {
+        "image": args.image, "steps": args.steps, "train_demos": args.demos,
+        "episodes": args.episodes,
+    }  # fmt: skip
+    size = dataclasses.replace(size, **{k: v for k, v in overrides.items() if v is not None})
     work, train = args.workdir, args.train_instance
     unseen = list(size.unseen)
     t0 = time.perf_counter()
@@ -322,6 +338,7 @@ def main(argv: list[str] | None = None) -> int:
         Job(name, obs, size, train_ds, evals, [train, *unseen], work / f"models/{name}",
             args.features, args.models_dir)
         for name, obs in POLICIES.items()
+        if name in args.policies
     ]  # fmt: skip
     results: dict[str, dict[str, Any]] = {}
     ctx = get_context("spawn")
@@ -335,7 +352,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"(loss {r['train_loss']:.4f}), evaluated in {r['eval_seconds']:.0f} s",
                 flush=True,
             )
-    results = {k: results[k] for k in POLICIES}
+    results = {k: results[k] for k in POLICIES if k in results}
     summary = summarise(results, train, unseen)
     total = time.perf_counter() - t0
     print()

@@ -32,12 +32,12 @@ from trainer.sim import Observer, ScoopEnv, instance_prompt, rollouts
 from trainer.train import train
 
 CAM = "robot0_agentview_left"
-SIZE = 32
+SIZE = 40  # the crop (36 px) gives ResNet-18 a 2x2 map: keypoints need 2x2 or more
 
 
 @pytest.fixture(scope="module")
 def gt_dataset(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """Four expert demos of rice (episodes 0..3), one camera at 32 px, ground-truth features."""
+    """Four expert demos of rice (episodes 0..3), one camera at 40 px, ground-truth features."""
     root = tmp_path_factory.mktemp("sim")
     write_sample_hdf5(root / "rice.hdf5", demos=4, seed=0, cameras=[CAM], size=SIZE)
     import_hdf5(root / "rice.hdf5", root / "rice.zarr")

@@ -15,6 +15,7 @@ import torch
 
 from pipeline import schema
 from pipeline.config import ExperimentConfig, ModelsConfig
+from pipeline.errors import ConfigError
 from pipeline.models.tiny import write_tiny_models
 from pipeline.run_stage import main
 from pipeline.store import Store
@@ -31,7 +32,7 @@ SMALL = {
     "n_obs_steps": 2,
     "n_action_steps": 4,
     "batch_size": 8,
-    "image_size": [16, 16],
+    "image_size": [40, 40],  # cropped to 35: a 2x2 feature map, the least keypoints can use
     "crop": 0.875,
     "down_dims": [16, 32],
     "n_groups": 4,
@@ -291,3 +292,31 @@ def test_train_stage_errors_are_one_line(stores: Stores, tmp_path: Path, capsys)
         "train@nope: error: params.yaml: no experiment 'nope' under experiments "
         "(known: none defined)\n"
     )
+
+
+@pytest.mark.parametrize("mode", ["mask_depth", "rgb"])
+def test_the_policy_sees_its_images(stores: Stores, trained: dict[str, Path], mode: str) -> None:
+    """Other images, the same low-dim and noise: other actions (a 1x1 feature map would give
+    keypoints that never change, a policy blind to its camera)."""
+    policy = S2Policy.load(trained[mode], features=False)
+    cfg = small(["rgb"] if mode == "rgb" else ["mask", "depth"])
+    data = load_experiment(cfg, dataset=stores.dataset("rice"))
+    batch = data.train.batch(np.arange(4))
+    policy.reset(0)
+    a = policy.act(batch.images, batch.lowdim)
+    policy.reset(0)
+    b = policy.act(batch.images.flip(-1), batch.lowdim)
+    assert not torch.equal(a, b)
+    assert (a - b).abs().max() > 1e-4
+
+
+def test_images_too_small_for_keypoints_are_refused(stores: Stores, tmp_path: Path) -> None:
+    cfg = small(["mask", "depth"], image_size=[32, 32], crop=0.9)
+    data = load_experiment(cfg, dataset=stores.dataset("rice"))
+    with pytest.raises(ConfigError, match=r"experiments\.small: images of 32x32 cropped to 29x29 "
+                       r"give ResNet-18 a 1x1 feature map, on which spatial-softmax keypoints "
+                       r"carry no information"):  # fmt: skip
+        train(cfg, data, tmp_path / "out", name="small")
+    assert not (tmp_path / "out").exists()
+    train(small(["mask", "depth"], image_size=[32, 32], pool="avg", steps=1), data,
+          tmp_path / "avg", name="avg")  # fmt: skip

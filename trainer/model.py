@@ -56,6 +56,13 @@ class ModelSpec:
         return max(1, round(h * self.crop)), max(1, round(w * self.crop))
 
     @property
+    def feature_hw(self) -> tuple[int, int]:
+        """ResNet-18's last feature map for the crop: the stem and three stages each halve a
+        side, rounding up (32x in all)."""
+        h, w = self.crop_hw
+        return -(-h // 32), -(-w // 32)
+
+    @property
     def cond_dim(self) -> int:
         return self.n_obs_steps * (FEATURES[self.pool] + self.lowdim_dim)
 

@@ -27,6 +27,7 @@ from diffusers.training_utils import EMAModel
 from tqdm import tqdm
 
 from pipeline.config import ExperimentConfig, check_experiment, to_dict
+from pipeline.errors import ConfigError
 from pipeline.models.loading import resolve_device
 from trainer.checkpoint import FILENAME, CheckpointError, load_checkpoint, save_checkpoint
 from trainer.data import Batch, ExperimentData, WindowSet
@@ -55,9 +56,11 @@ class TrainReport:
         return f"{self.steps} steps in {self.seconds:.0f} s, loss {first:.4f} -> {last:.4f}"
 
 
-def model_spec(cfg: ExperimentConfig, record: dict[str, Any]) -> ModelSpec:
+def model_spec(cfg: ExperimentConfig, record: dict[str, Any], name: str = "") -> ModelSpec:
+    """The network's shapes; refuses keypoints on a 1x1 feature map, where every keypoint is
+    the map's centre whatever the image shows (the policy would be blind)."""
     c, h, w = record["image_shape"]
-    return ModelSpec(
+    spec = ModelSpec(
         in_channels=c,
         image_hw=(h, w),
         lowdim_dim=record["lowdim_dim"],
@@ -71,6 +74,15 @@ def model_spec(cfg: ExperimentConfig, record: dict[str, Any]) -> ModelSpec:
         crop=cfg.crop,
         pool=cfg.pool,
     )
+    if spec.pool == "keypoints" and min(spec.feature_hw) < 2:
+        ch, cw = spec.crop_hw
+        raise ConfigError(
+            f"experiments.{name or '<name>'}: images of {h}x{w} cropped to {ch}x{cw} give "
+            f"ResNet-18 a {spec.feature_hw[0]}x{spec.feature_hw[1]} feature map, on which "
+            "spatial-softmax keypoints carry no information: set image_size so that the crop "
+            "is at least 33 pixels a side (image_size [40, 40] at crop 0.9), or pool: avg"
+        )
+    return spec
 
 
 def step_seed(seed: int, step: int) -> int:
@@ -97,7 +109,7 @@ class Trainer:
         self.record = data.record(cfg)
         self.device = torch.device(resolve_device(cfg.device))
         torch.manual_seed(cfg.seed)  # the initial weights
-        self.spec = model_spec(cfg, self.record)
+        self.spec = model_spec(cfg, self.record, name)
         self.net = PolicyNet(self.spec).to(self.device)
         self.opt = torch.optim.AdamW(
             self.net.parameters(), lr=cfg.lr, betas=BETAS, weight_decay=WEIGHT_DECAY, fused=True
