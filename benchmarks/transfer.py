@@ -31,13 +31,13 @@ everything runs.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
-import dataclasses
 from dataclasses import asdict, dataclass
 from multiprocessing import get_context
 from pathlib import Path
@@ -80,8 +80,10 @@ class Size:
     eval_windows: int
 
 
-FULL = Size(32, 100, 6, 1500, 32, 1e-3, 50, 50, UNSEEN_INSTANCES, 8, 128)
-QUICK = Size(32, 8, 2, 20, 8, 1e-3, 5, 4, UNSEEN_INSTANCES[:2], 4, 16)
+# 40 px: the crop (36 px) gives ResNet-18 a 2x2 feature map, the least spatial-softmax keypoints
+# can read (at 32 px the map is 1x1 and every policy is blind to its camera).
+FULL = Size(40, 100, 6, 2000, 32, 1e-3, 50, 50, UNSEEN_INSTANCES, 8, 128)
+QUICK = Size(40, 8, 2, 20, 8, 1e-3, 5, 4, UNSEEN_INSTANCES[:2], 4, 16)
 
 
 def prompt_of(instance: str) -> str:

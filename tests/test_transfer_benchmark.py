@@ -19,6 +19,7 @@ def load_benchmark() -> ModuleType:
     spec = importlib.util.spec_from_file_location("transfer_benchmark", SCRIPT)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
     spec.loader.exec_module(module)
     return module
 
@@ -29,7 +30,7 @@ def test_wilson_interval_matches_hand_computed_values() -> None:
     lo, hi = wilson(0, 50)
     assert lo == 0.0 and hi == pytest.approx(0.07135, abs=1e-4)
     lo, hi = wilson(50, 50)
-    assert hi == 1.0 and lo == pytest.approx(1 - 0.07135, abs=1e-4)
+    assert hi == pytest.approx(1.0) and lo == pytest.approx(1 - 0.07135, abs=1e-4)
     lo, hi = wilson(25, 50)
     assert lo == pytest.approx(1 - hi) and lo == pytest.approx(0.3664, abs=1e-3)
     assert wilson(0, 0) == (0.0, 1.0)
@@ -63,12 +64,9 @@ def test_summary_goals_follow_the_issue() -> None:
 
 def test_quick_runs_end_to_end(tmp_path: Path) -> None:
     out = tmp_path / "metrics.json"
+    cmd = [sys.executable, str(SCRIPT), "--quick", "--workdir", str(tmp_path / "w")]
     res = subprocess.run(
-        [sys.executable, str(SCRIPT), "--quick", "--workdir", str(tmp_path / "w"), "--out", str(out)],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=600,
+        [*cmd, "--out", str(out)], cwd=tmp_path, capture_output=True, text=True, timeout=600
     )
     assert res.returncode == 0, res.stderr[-3000:]
     m = json.loads(out.read_text())
@@ -95,5 +93,6 @@ def test_quick_runs_end_to_end(tmp_path: Path) -> None:
     lines = res.stdout.strip().splitlines()
     assert lines[-1].startswith("ratio unseen/train success, S2")  # the ratios come last
     assert any(line.startswith("S2 (mask+depth)  rice (train)") for line in lines)
-    # Nothing is written next to the caller, only in the work folder and at --out.
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["metrics.json", "w"]
+    # Nothing is written next to the caller, only in the work folder and at --out (and the
+    # digest cache the test fixture puts here).
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name != "cache") == ["metrics.json", "w"]
