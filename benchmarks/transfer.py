@@ -3,7 +3,7 @@ trained on one instance of the scooping task and run in the simulator on that in
 every unseen one.
 
     .venv/bin/python benchmarks/transfer.py [--quick] [--features ground_truth|models]
-        [--workdir DIR] [--out metrics/transfer.json] [--models-dir DIR] [--jobs 2]
+        [--workdir DIR] [--out metrics/transfer.json] [--models-dir DIR] [--jobs 2] [--threads 1]
 
 1. Data: the scripted expert's demonstrations of the training instance (`--train-instance`,
    rice; seed 0: episodes 0 .. demos-1) and a few of every instance for the offline error
@@ -23,7 +23,7 @@ every unseen one.
 Prints a table of success rates with Wilson 95% intervals and the offline error, then the
 summary and the goals (S² on unseen instances within 10 points of its training-instance
 success and at least 80%; RGB on unseen instances at least 40 points below its own). The
-metrics go to `--out` as JSON (`dvc metrics show`; benchmarks/dvc.yaml runs this as a stage).
+metrics go to `--out` as JSON (`dvc metrics show`; benchmarks/dvc/dvc.yaml runs this as a stage).
 Sized for about 30 minutes on a 2-core CPU; `--quick` is a few minutes and checks only that
 everything runs.
 """
@@ -179,13 +179,14 @@ class Job:
     out: Path
     features: str
     models_dir: Path | None
+    threads: int = 1
 
 
 def run_job(job: Job) -> dict[str, Any]:
-    """Train one policy and evaluate it; runs in a worker process on one thread."""
+    """Train one policy and evaluate it; runs in a worker process on `job.threads` threads."""
     import torch
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(job.threads)
     from trainer.data import load_experiment
     from trainer.evaluate import evaluate
     from trainer.policy import S2Policy
@@ -299,6 +300,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workdir", type=Path, default=Path("data/benchmarks/transfer"))
     ap.add_argument("--out", type=Path, help="metrics JSON (default WORKDIR/metrics.json)")
     ap.add_argument("--jobs", type=int, default=2, help="policies trained at once (processes)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads per process (1)")
     ap.add_argument("--image", type=int, help="override: rendered frame side, px")
     ap.add_argument("--steps", type=int, help="override: training steps")
     ap.add_argument("--demos", type=int, help="override: training demonstrations")
@@ -338,7 +340,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"data: {data_s:.0f} s", flush=True)
     jobs = [
         Job(name, obs, size, train_ds, evals, [train, *unseen], work / f"models/{name}",
-            args.features, args.models_dir)
+            args.features, args.models_dir, max(1, args.threads))
         for name, obs in POLICIES.items()
         if name in args.policies
     ]  # fmt: skip
