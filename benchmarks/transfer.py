@@ -225,9 +225,7 @@ def run_job(job: Job) -> dict[str, Any]:
         "train_loss": report.log[-1]["loss"] if report.log else None,
         "train_seconds": round(trained - t0, 1),
         "eval_seconds": round(time.perf_counter() - trained, 1),
-        "offline_mse": {
-            ("held_out" if k == "held_out" else k): v["mse"] for k, v in offline.items()
-        },
+        "offline_mse": {k: v["mse"] for k, v in offline.items()},
         "closed_loop": closed,
     }
 

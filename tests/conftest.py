@@ -40,6 +40,26 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def trainer_stores(tmp_path_factory: pytest.TempPathFactory, tiny: Path) -> Any:
+    """The trainer tests' imported, feature and dataset stores (`tests.trainer_stores`), built
+    once per run by whichever test module asks first."""
+    from tests.trainer_stores import session_stores
+
+    return session_stores(tmp_path_factory.getbasetemp(), tiny)
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread() -> Iterator[None]:
+    """Tiny ops on a shared 2-core machine: one torch thread is faster and steadier."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="session")
 def sample_h5(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A small RoboCasa-layout sample: 3 demos of 12 steps."""
     path = tmp_path_factory.mktemp("sample") / "rice.hdf5"

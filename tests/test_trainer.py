@@ -19,7 +19,7 @@ from pipeline.errors import ConfigError
 from pipeline.models.tiny import write_tiny_models
 from pipeline.run_stage import main
 from pipeline.store import Store
-from tests.trainer_stores import CAMERA, Stores, session_stores
+from tests.trainer_stores import CAMERA, Stores
 from trainer.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from trainer.data import load_eval_set, load_experiment
 from trainer.evaluate import evaluate, evaluate_set
@@ -50,18 +50,12 @@ def small(obs: list[str], **change: Any) -> ExperimentConfig:
     return ExperimentConfig(variant="rice", obs=obs, eval_on=["cereal"], **{**SMALL, **change})  # type: ignore[arg-type]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    """Tiny ops on a shared 2-core machine: one torch thread is faster and steadier."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="session")
-def stores(tmp_path_factory: pytest.TempPathFactory, tiny: Path) -> Stores:
-    return session_stores(tmp_path_factory.getbasetemp(), tiny)
+def stores(trainer_stores: Stores) -> Stores:
+    return trainer_stores
 
 
 def weights(path: Path) -> dict[str, torch.Tensor]:

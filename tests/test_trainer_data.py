@@ -3,8 +3,6 @@ experiment params the train@ / evaluate@ stages list."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
@@ -15,7 +13,7 @@ from pipeline.config import ExperimentConfig, check_experiment, experiment_keys,
 from pipeline.errors import ConfigError
 from pipeline.store import Store
 from tests.conftest import REPO
-from tests.trainer_stores import CAMERA, Stores, session_stores
+from tests.trainer_stores import CAMERA, Stores
 from trainer.data import (
     load_episodes,
     load_experiment,
@@ -25,19 +23,12 @@ from trainer.data import (
     split_episodes,
 )
 
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    """Tiny ops on a shared 2-core machine: one torch thread is faster and steadier."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="session")
-def stores(tmp_path_factory: pytest.TempPathFactory, tiny: Path) -> Stores:
-    return session_stores(tmp_path_factory.getbasetemp(), tiny)
+def stores(trainer_stores: Stores) -> Stores:
+    return trainer_stores
 
 
 def test_windows_and_padding_match_a_hand_computed_reference() -> None:

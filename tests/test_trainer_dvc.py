@@ -18,7 +18,7 @@ import yaml
 
 from tests.conftest import REPO
 from tests.test_trainer import SMALL
-from tests.trainer_stores import CAMERA, VARIANTS, Stores, session_stores
+from tests.trainer_stores import CAMERA, VARIANTS, Stores
 
 UPSTREAM = [
     *(f"import@{s}" for s, _, _ in VARIANTS.values()),
@@ -41,8 +41,8 @@ def dvc(repo: Path, *args: str) -> str:
 
 
 @pytest.fixture(scope="module")
-def repo(tmp_path_factory: pytest.TempPathFactory, tiny: Path) -> Path:
-    stores: Stores = session_stores(tmp_path_factory.getbasetemp(), tiny)
+def repo(tmp_path_factory: pytest.TempPathFactory, trainer_stores: Stores) -> Path:
+    stores = trainer_stores
     repo = tmp_path_factory.mktemp("trainrepo")
     shutil.copytree(stores.root / "data", repo / "data")
     shutil.copytree(stores.root / "weights", repo / "weights")
