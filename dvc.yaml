@@ -142,6 +142,7 @@ stages:
         - experiments.${key}.image_size
         - experiments.${key}.crop
         - experiments.${key}.pool
+        - experiments.${key}.resnet_widths
       outs:
         - models/${key}
       metrics:

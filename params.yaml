@@ -62,6 +62,7 @@ experiments:
     image_size: [40, 40]        # [H, W] (null: as stored, 128x128 here); the crop needs >= 33 px
     crop: 0.9                   # random crops of 0.9 x the side in training, centred after
     pool: keypoints             # image features: spatial-softmax keypoints, or avg
+    resnet_widths: [64, 128, 256, 512]  # the encoder's stages: ResNet-18
     inference_steps: 16         # DDIM steps when sampling
     eval_windows: 128           # windows evaluated per set (evenly spaced); null: all
   rgb_rice:                      # the RGB diffusion-policy baseline
@@ -86,5 +87,6 @@ experiments:
     image_size: [40, 40]        # [H, W] (null: as stored, 128x128 here); the crop needs >= 33 px
     crop: 0.9                   # random crops of 0.9 x the side in training, centred after
     pool: keypoints             # image features: spatial-softmax keypoints, or avg
+    resnet_widths: [64, 128, 256, 512]  # the encoder's stages: ResNet-18
     inference_steps: 16         # DDIM steps when sampling
     eval_windows: 128           # windows evaluated per set (evenly spaced); null: all

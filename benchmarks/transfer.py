@@ -24,7 +24,7 @@ Prints a table of success rates with Wilson 95% intervals and the offline error,
 summary and the goals (S² on unseen instances within 10 points of its training-instance
 success and at least 80%; RGB on unseen instances at least 40 points below its own). The
 metrics go to `--out` as JSON (`dvc metrics show`; benchmarks/dvc/dvc.yaml runs this as a stage).
-Sized for about 30 minutes on a 2-core CPU; `--quick` is a few minutes and checks only that
+Sized for about 15 minutes on a 2-core CPU; `--quick` is a few minutes and checks only that
 everything runs.
 """
 
@@ -61,6 +61,10 @@ LOWDIM = ["robot0_eef_pos"]
 POLICIES = {"rgb": ["rgb"], "mask": ["mask"], "depth": ["depth"], "s2": ["mask", "depth"]}
 LABELS = {"rgb": "RGB", "mask": "mask only", "depth": "depth only", "s2": "S2 (mask+depth)"}
 TRAIN_SEED, EVAL_DEMO_SEED, EPISODE_SEED0, NOISE_SEED = 0, 1, 100_000, 0
+# The encoder: ResNet-18's first two stages. On 36 px crops they leave a 5x5 feature map for the
+# keypoints (ResNet-18's four leave 2x2, too coarse to tell where a bowl is) at a fifth of the
+# cost per step (0.09 s against 0.47 s for a batch of 32, one thread).
+RESNET_WIDTHS = [32, 64]
 
 
 @dataclass(frozen=True)
@@ -80,9 +84,9 @@ class Size:
     eval_windows: int
 
 
-# 40 px: the crop (36 px) gives ResNet-18 a 2x2 feature map, the least spatial-softmax keypoints
-# can read (at 32 px the map is 1x1 and every policy is blind to its camera).
-FULL = Size(40, 100, 6, 2000, 32, 1e-3, 50, 50, UNSEEN_INSTANCES, 8, 128)
+# 40 px frames, cropped to 36: RESNET_WIDTHS leave a 5x5 feature map. 100 demonstrations and
+# 4000 steps: about 7 minutes of training per policy on one thread, two policies at once.
+FULL = Size(40, 100, 6, 4000, 32, 1e-3, 50, 50, UNSEEN_INSTANCES, 8, 128)
 QUICK = Size(40, 8, 2, 20, 8, 1e-3, 5, 4, UNSEEN_INSTANCES[:2], 4, 16)
 
 
@@ -104,6 +108,7 @@ def experiment(size: Size, obs: list[str]) -> ExperimentConfig:
             "lr": size.lr,
             "warmup_steps": size.warmup,
             "down_dims": [32, 64, 128],
+            "resnet_widths": RESNET_WIDTHS,
             "val_ratio": 0.05,
             "seed": TRAIN_SEED,
             "inference_steps": size.inference_steps,

@@ -264,6 +264,9 @@ class ExperimentConfig:
     # Image features: spatial-softmax keypoints (diffusion_policy's image encoder) or the
     # average over positions (torchvision's resnet18 head); see trainer/model.py.
     pool: Literal["keypoints", "avg"] = field(default="keypoints", metadata=TRAIN)
+    # The image encoder's stages (two basic blocks each): ResNet-18 by default; fewer, narrower
+    # stages keep a finer feature map on small images at a fraction of the cost.
+    resnet_widths: list[int] = field(default_factory=lambda: [64, 128, 256, 512], metadata=TRAIN)
     inference_steps: int = field(default=16, metadata={**EVALUATE, "range": (1, 100)})
     eval_windows: int | None = field(default=256, metadata={**EVALUATE, "range": (1, None)})
     device: str = "auto"  # where, not what: no stage lists it (auto: CUDA when present)
@@ -286,6 +289,11 @@ def check_experiment(exp: ExperimentConfig, where: str) -> ExperimentConfig:
         raise ConfigError(
             f"{where}: n_obs_steps - 1 + n_action_steps ({exp.n_obs_steps - 1} + "
             f"{exp.n_action_steps}) must not exceed horizon ({exp.horizon})"
+        )
+    if not exp.resnet_widths or any(w < 16 or w % 16 for w in exp.resnet_widths):
+        raise ConfigError(
+            f"{where}.resnet_widths is {exp.resnet_widths}; it needs at least one stage, each "
+            "width a multiple of 16 (GroupNorm takes groups of 16 channels)"
         )
     if not exp.down_dims or any(d < 1 or d % exp.n_groups for d in exp.down_dims):
         raise ConfigError(

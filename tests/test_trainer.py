@@ -23,6 +23,7 @@ from tests.trainer_stores import CAMERA, Stores
 from trainer.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from trainer.data import load_eval_set, load_experiment
 from trainer.evaluate import evaluate, evaluate_set
+from trainer.model import ModelSpec
 from trainer.policy import S2Policy
 from trainer.stages import TRAIN_STAGE
 from trainer.train import Trainer, train
@@ -183,12 +184,13 @@ def test_predict_on_raw_frames_equals_the_policy_on_the_datasets_features(
 def test_saved_and_loaded_policies_predict_identically(
     stores: Stores, trained: dict[str, Path], tmp_path: Path
 ) -> None:
-    cfg = small(["depth"])
+    cfg = small(["depth"], resnet_widths=[16, 32])  # a two-stage encoder, kept in the spec
     data = load_experiment(cfg, dataset=stores.dataset("rice"))
     trainer = Trainer(cfg, data, "depth")
     trainer.run(tmp_path)
     in_memory = S2Policy(trainer.state(), features=False)
     loaded = S2Policy.load(tmp_path, features=False)
+    assert loaded.spec.resnet_widths == (16, 32) and loaded.spec.feature_hw == (5, 5)
     batch = data.held_out.batch(np.arange(6)) if data.held_out else None
     assert batch is not None
     torch.testing.assert_close(
@@ -304,11 +306,23 @@ def test_the_policy_sees_its_images(stores: Stores, trained: dict[str, Path], mo
     assert (a - b).abs().max() > 1e-4
 
 
+def test_encoder_stages_set_the_feature_map_and_old_specs_read_as_resnet18() -> None:
+    spec = ModelSpec(2, (40, 40), 3, 12, 16, 2, crop=0.9)  # crop 36
+    assert spec.resnet_widths == (64, 128, 256, 512) and spec.feature_hw == (2, 2)
+    assert dataclasses.replace(spec, resnet_widths=(32, 64)).feature_hw == (5, 5)
+    assert dataclasses.replace(spec, resnet_widths=(32, 64, 128)).feature_hw == (3, 3)
+    old = {k: v for k, v in spec.to_dict().items() if k != "resnet_widths"}
+    assert ModelSpec.from_dict(old) == spec
+    two = dataclasses.replace(spec, resnet_widths=(32, 64), pool="avg")
+    assert ModelSpec.from_dict(json.loads(json.dumps(two.to_dict()))) == two
+    assert two.cond_dim == 2 * (64 + 3)  # avg: the last stage's width per image
+
+
 def test_images_too_small_for_keypoints_are_refused(stores: Stores, tmp_path: Path) -> None:
     cfg = small(["mask", "depth"], image_size=[32, 32], crop=0.9)
     data = load_experiment(cfg, dataset=stores.dataset("rice"))
     with pytest.raises(ConfigError, match=r"experiments\.small: images of 32x32 cropped to 29x29 "
-                       r"give ResNet-18 a 1x1 feature map, on which spatial-softmax keypoints "
+                       r"give the ResNet a 1x1 feature map, on which spatial-softmax keypoints "
                        r"carry no information"):  # fmt: skip
         train(cfg, data, tmp_path / "out", name="small")
     assert not (tmp_path / "out").exists()

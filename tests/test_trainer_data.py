@@ -168,6 +168,8 @@ def test_dvc_yaml_lists_exactly_the_keys_each_stage_reads() -> None:
         ({"obs": ["normals"]}, r"obs\[0\] is 'normals'; allowed: 'mask', 'depth', 'rgb'"),
         ({"horizon": 10}, r"horizon \(10\) must be divisible by 2\^\(len\(down_dims\) - 1\) = 4"),
         ({"down_dims": [30, 64]}, r"down_dims is \[30, 64\]; .* multiple of n_groups \(8\)"),
+        ({"resnet_widths": [24, 64]}, r"resnet_widths is \[24, 64\]; .* multiple of 16"),
+        ({"resnet_widths": []}, r"resnet_widths is \[\]; it needs at least one stage"),
         ({"n_action_steps": 16}, r"n_obs_steps - 1 \+ n_action_steps \(1 \+ 16\) must not"),
         ({"image_size": [64]}, r"image_size is \[64\]; it must be \[height, width\]"),
         ({"steps": 0}, r"steps is 0; it must be at least 1"),

@@ -96,3 +96,15 @@ def test_quick_runs_end_to_end(tmp_path: Path) -> None:
     # Nothing is written next to the caller, only in the work folder and at --out (and the
     # digest cache the test fixture puts here).
     assert sorted(p.name for p in tmp_path.iterdir() if p.name != "cache") == ["metrics.json", "w"]
+
+
+def test_the_full_recipe_leaves_the_keypoints_a_5x5_map() -> None:
+    """ResNet-18 on the benchmark's 40 px frames leaves a 2x2 map, too coarse to learn the task
+    (measured: S² 15% on its own training instance); the recipe's two stages leave 5x5."""
+    from trainer.train import model_spec
+
+    bench = load_benchmark()
+    side = bench.FULL.image
+    record = {"image_shape": [2, side, side], "lowdim_dim": 3, "action_dim": 12}
+    spec = model_spec(bench.experiment(bench.FULL, ["mask", "depth"]), record)
+    assert spec.resnet_widths == (32, 64) and spec.feature_hw == (5, 5)

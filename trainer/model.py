@@ -1,6 +1,7 @@
 """The S²-Diffusion network: a ResNet-18 image encoder and a FiLM-conditioned 1-D U-Net.
 
-The image encoder is transformers' `ResNetModel` in its ResNet-18 configuration with as many
+The image encoder is transformers' `ResNetModel`, by default in its ResNet-18 configuration
+(`resnet_widths` picks fewer or narrower stages), with as many
 input channels as the observation has (2 for mask + depth, 1, or 3 for RGB), every BatchNorm
 replaced by GroupNorm (num_features // 16 groups, as diffusion_policy does: batch statistics
 do not suit small, correlated batches), trained from scratch, average-pooled to 512 features.
@@ -28,9 +29,9 @@ from torch import nn
 from transformers import ResNetConfig, ResNetModel
 
 TRAIN_TIMESTEPS = 100
-WIDTH = 512  # ResNet-18's last feature map
+RESNET18 = (64, 128, 256, 512)  # ResNet-18's stage widths
 KEYPOINTS = 32  # spatial-softmax keypoints (robomimic's default)
-FEATURES = {"keypoints": 64, "avg": WIDTH}  # per image, what the U-Net is conditioned on
+KEYPOINT_FEATURES = 64  # per image with `keypoints`; `avg` gives the last stage's width
 
 
 @dataclass(frozen=True)
@@ -49,6 +50,7 @@ class ModelSpec:
     step_embed_dim: int = 128
     crop: float = 0.9
     pool: str = "keypoints"
+    resnet_widths: tuple[int, ...] = RESNET18
 
     @property
     def crop_hw(self) -> tuple[int, int]:
@@ -57,23 +59,32 @@ class ModelSpec:
 
     @property
     def feature_hw(self) -> tuple[int, int]:
-        """ResNet-18's last feature map for the crop: the stem and three stages each halve a
-        side, rounding up (32x in all)."""
+        """The ResNet's last feature map for the crop: the stem quarters a side, every stage
+        after the first halves it, rounding up (32x in all for ResNet-18's four stages)."""
         h, w = self.crop_hw
-        return -(-h // 32), -(-w // 32)
+        scale = 4 * 2 ** (len(self.resnet_widths) - 1)
+        return -(-h // scale), -(-w // scale)
+
+    @property
+    def image_features(self) -> int:
+        return KEYPOINT_FEATURES if self.pool == "keypoints" else self.resnet_widths[-1]
 
     @property
     def cond_dim(self) -> int:
-        return self.n_obs_steps * (FEATURES[self.pool] + self.lowdim_dim)
+        return self.n_obs_steps * (self.image_features + self.lowdim_dim)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
-        d["image_hw"], d["down_dims"] = list(self.image_hw), list(self.down_dims)
+        for key in ("image_hw", "down_dims", "resnet_widths"):
+            d[key] = list(d[key])
         return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ModelSpec:
-        return cls(**{**d, "image_hw": tuple(d["image_hw"]), "down_dims": tuple(d["down_dims"])})
+        """Checkpoints from before `resnet_widths` existed hold ResNet-18 (the default)."""
+        keys = ("image_hw", "down_dims", "resnet_widths")
+        tuples: dict[str, Any] = {k: tuple(d[k]) for k in keys if k in d}
+        return cls(**{**d, **tuples})
 
 
 # -- image encoder ------------------------------------------------------------------------------
@@ -87,13 +98,15 @@ def _group_norm(module: nn.Module) -> None:
             _group_norm(child)
 
 
-def resnet18(in_channels: int) -> ResNetModel:
-    """ResNet-18 (11.2 M parameters for 2 channels) with GroupNorm, randomly initialised."""
+def resnet(in_channels: int, widths: tuple[int, ...] = RESNET18) -> ResNetModel:
+    """A ResNet of two basic blocks per stage with GroupNorm, randomly initialised: ResNet-18
+    (11.2 M parameters for 2 channels) with the default widths. Fewer, narrower stages keep a
+    finer last feature map on small images and cost a fraction (`resnet_widths` in params)."""
     config = ResNetConfig(
         layer_type="basic",
-        depths=[2, 2, 2, 2],
-        hidden_sizes=[64, 128, 256, 512],
-        embedding_size=64,
+        depths=[2] * len(widths),
+        hidden_sizes=list(widths),
+        embedding_size=widths[0],
         num_channels=in_channels,
     )
     model = ResNetModel(config)
@@ -143,22 +156,28 @@ class SpatialSoftmax(nn.Module):
 
 
 class ImageEncoder(nn.Module):
-    """(N, C, H, W) in [-1, 1] -> (N, features): crop, ResNet-18, pool.
+    """(N, C, H, W) in [-1, 1] -> (N, features): crop, ResNet, pool.
 
-    `keypoints` pools by spatial softmax (64 features), `avg` by the mean over positions (512,
-    torchvision's resnet18 without its classifier). Average-pooled features after a ReLU share a
-    large positive offset; with Adam, every FiLM weight reading them then moves the same way
-    each step, which drowns the conditioning: measured here, a few episodes that keypoints (or
-    low-dim alone) fit in 200 steps stay at the unconditional loss with `avg`.
+    `keypoints` pools by spatial softmax (64 features), `avg` by the mean over positions (the
+    last stage's width: 512, torchvision's resnet18 without its classifier). Average-pooled
+    features after a ReLU share a large positive offset; with Adam, every FiLM weight reading
+    them then moves the same way each step, which drowns the conditioning: measured here, a few
+    episodes that keypoints (or low-dim alone) fit in 200 steps stay at the unconditional loss
+    with `avg`.
     """
 
-    def __init__(self, in_channels: int, crop_hw: tuple[int, int], pool: str = "keypoints") -> None:
+    def __init__(
+        self,
+        in_channels: int,
+        crop_hw: tuple[int, int],
+        pool: str = "keypoints",
+        widths: tuple[int, ...] = RESNET18,
+    ) -> None:
         super().__init__()
         self.crop_hw = crop_hw
-        self.resnet = resnet18(in_channels)
-        self.pool = (
-            SpatialSoftmax(WIDTH, KEYPOINTS, FEATURES[pool]) if pool == "keypoints" else None
-        )
+        self.resnet = resnet(in_channels, widths)
+        keypoints = pool == "keypoints"
+        self.pool = SpatialSoftmax(widths[-1], KEYPOINTS, KEYPOINT_FEATURES) if keypoints else None
 
     def forward(
         self, images: torch.Tensor, generator: torch.Generator | None = None
@@ -285,7 +304,7 @@ class PolicyNet(nn.Module):
     def __init__(self, spec: ModelSpec) -> None:
         super().__init__()
         self.spec = spec
-        self.encoder = ImageEncoder(spec.in_channels, spec.crop_hw, spec.pool)
+        self.encoder = ImageEncoder(spec.in_channels, spec.crop_hw, spec.pool, spec.resnet_widths)
         self.unet = ConditionalUnet1D(spec)
 
     def condition(

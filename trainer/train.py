@@ -73,14 +73,16 @@ def model_spec(cfg: ExperimentConfig, record: dict[str, Any], name: str = "") ->
         step_embed_dim=cfg.step_embed_dim,
         crop=cfg.crop,
         pool=cfg.pool,
+        resnet_widths=tuple(cfg.resnet_widths),
     )
     if spec.pool == "keypoints" and min(spec.feature_hw) < 2:
         ch, cw = spec.crop_hw
         raise ConfigError(
             f"experiments.{name or '<name>'}: images of {h}x{w} cropped to {ch}x{cw} give "
-            f"ResNet-18 a {spec.feature_hw[0]}x{spec.feature_hw[1]} feature map, on which "
+            f"the ResNet a {spec.feature_hw[0]}x{spec.feature_hw[1]} feature map, on which "
             "spatial-softmax keypoints carry no information: set image_size so that the crop "
-            "is at least 33 pixels a side (image_size [40, 40] at crop 0.9), or pool: avg"
+            "is at least 33 pixels a side for ResNet-18 (image_size [40, 40] at crop 0.9), "
+            "fewer resnet_widths, or pool: avg"
         )
     return spec
 

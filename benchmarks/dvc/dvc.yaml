@@ -1,7 +1,7 @@
 # The category-transfer benchmark as DVC stages. This folder is a DVC project of its own
 # (`dvc init --subdir`), so the repository's pipeline never sees these stages: `dvc repro`,
 # `dvc status` and `dvc metrics show` at the root stay about your data. From this folder:
-#   dvc repro transfer@ground_truth     # this CPU: about 30 minutes
+#   dvc repro transfer@ground_truth     # this CPU: about 15 minutes
 #   dvc repro transfer@models           # needs the real weights in ../../weights
 #   dvc metrics show
 # The work folder (data, policies) stays outside DVC's cache; the metrics are the output.
