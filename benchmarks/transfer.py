@@ -23,7 +23,9 @@ every unseen one.
 Prints a table of success rates with Wilson 95% intervals and the offline error, then the
 summary and the goals (S² on unseen instances within 10 points of its training-instance
 success and at least 80%; RGB on unseen instances at least 40 points below its own). The
-metrics go to `--out` as JSON (`dvc metrics show`; benchmarks/dvc/dvc.yaml runs this as a stage).
+goals and each policy's summary go to `--out` as JSON (what `dvc metrics show` shows;
+benchmarks/dvc/dvc.yaml runs this as a stage), everything else (per instance, seeds, timings)
+to WORKDIR/results.json.
 Sized for about 15 minutes on a 2-core CPU; `--quick` is a few minutes and checks only that
 everything runs.
 """
@@ -45,14 +47,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline.config import (
-    AssembleStage,
-    ExperimentConfig,
-    depth_stage,
-    parse_params,
-    parse_section,
-    segment_stage,
-)
+from pipeline.config import ExperimentConfig, parse_params, parse_section
 from pipeline.errors import S2Error
 from pipeline.samples.instances import INSTANCES, TRAINING_INSTANCES, UNSEEN_INSTANCES
 
@@ -133,9 +128,7 @@ def build_dataset(
     models_dir: Path | None,
 ) -> Path:
     """Sample file -> imported store -> depth and mask stores -> dataset, as the stages do."""
-    from pipeline.derived.assemble import build_dataset as assemble
-    from pipeline.derived.depth import build_depth
-    from pipeline.derived.segment import build_masks
+    from pipeline.derived.chain import build_variant
     from pipeline.derived.tasks import LocalExecutor
     from pipeline.samples.hdf5 import write_sample_hdf5
     from pipeline.sources.hdf5 import import_hdf5
@@ -161,12 +154,11 @@ def build_dataset(
         },
         "benchmarks/transfer.py",
     )
-    local = LocalExecutor()
     depth, mask = work / f"features/{variant}/depth.zarr", work / f"features/{variant}/mask.zarr"
-    build_depth(depth_stage(params), imported, depth, executor=local, force=True)
-    build_masks(segment_stage(params, variant), imported, mask, executor=local, force=True)
-    cfg = AssembleStage(variant, prompt_of(instance), None)
-    assemble(cfg, imported, depth, mask, out, force=True)
+    build_variant(
+        params, variant, imported, depth, mask, out, executor=LocalExecutor(), force=True,
+        origin="benchmarks/transfer.py",
+    )  # fmt: skip
     return out
 
 
@@ -361,6 +353,10 @@ def main(argv: list[str] | None = None) -> int:
             )
     results = {k: results[k] for k in POLICIES if k in results}
     summary = summarise(results, train, unseen)
+    for name, r in results.items():  # the offline error beside the success rates
+        mse = r["offline_mse"]
+        summary["policies"][name]["offline_mse_train"] = mse[train]
+        summary["policies"][name]["offline_mse_unseen"] = sum(mse[u] for u in unseen) / len(unseen)
     total = time.perf_counter() - t0
     print()
     print("\n".join(table(results, train, unseen)))
@@ -376,7 +372,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"goal {goal}: {'PASS' if ok else 'FAIL'}")
     out = args.out or work / "metrics.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    metrics = {
+    metrics = {  # what `dvc metrics show` shows: the goals and each policy's summary
+        "features": args.features,
+        "train_instance": train,
+        **summary,
+    }
+    details = {
         "features": args.features,
         "train_instance": train,
         "unseen_instances": unseen,
@@ -394,7 +395,8 @@ def main(argv: list[str] | None = None) -> int:
         "cpus": os.cpu_count(),
     }
     out.write_text(json.dumps(metrics, indent=2) + "\n")
-    print(f"wrote {out}; {total / 60:.1f} min in all")
+    (work / "results.json").write_text(json.dumps(details, indent=2) + "\n")
+    print(f"wrote {out} and {work / 'results.json'}; {total / 60:.1f} min in all")
     # Ratios last: unseen success over training-instance success, per policy.
     for name, s in summary["policies"].items():
         ratio = s["unseen_success"] / s["train_success"] if s["train_success"] else float("nan")

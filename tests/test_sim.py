@@ -12,17 +12,8 @@ import pytest
 import torch
 
 from pipeline import schema
-from pipeline.config import (
-    AssembleStage,
-    ExperimentConfig,
-    depth_stage,
-    parse_params,
-    parse_section,
-    segment_stage,
-)
-from pipeline.derived.assemble import build_dataset
-from pipeline.derived.depth import build_depth
-from pipeline.derived.segment import build_masks
+from pipeline.config import ExperimentConfig, parse_params, parse_section
+from pipeline.derived.chain import build_variant
 from pipeline.samples.hdf5 import write_sample_hdf5
 from pipeline.sources.hdf5 import import_hdf5
 from pipeline.store import Store
@@ -49,10 +40,7 @@ def gt_dataset(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
             "segment": {"method": "ground_truth"},
         }
     )
-    build_depth(depth_stage(params), root / "rice.zarr", root / "d.zarr")
-    build_masks(segment_stage(params, "rice"), root / "rice.zarr", root / "m.zarr")
-    cfg = AssembleStage("rice", "rice. bowl.", None)
-    build_dataset(cfg, root / "rice.zarr", root / "d.zarr", root / "m.zarr", root / "ds.zarr")
+    build_variant(params, "rice", *(root / f for f in ("rice.zarr", "d.zarr", "m.zarr", "ds.zarr")))
     return {"imported": root / "rice.zarr", "dataset": root / "ds.zarr", "root": root}
 
 

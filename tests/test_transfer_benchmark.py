@@ -69,8 +69,11 @@ def test_quick_runs_end_to_end(tmp_path: Path) -> None:
         [*cmd, "--out", str(out)], cwd=tmp_path, capture_output=True, text=True, timeout=600
     )
     assert res.returncode == 0, res.stderr[-3000:]
-    m = json.loads(out.read_text())
+    metrics = json.loads(out.read_text())  # dvc metrics show: the goals and the summaries
+    assert set(metrics) == {"features", "train_instance", "policies", "goals"}
+    m = json.loads((tmp_path / "w" / "results.json").read_text())  # everything
     assert m["features"] == "ground_truth" and m["train_instance"] == "rice"
+    assert m["policies"] == metrics["policies"] and m["goals"] == metrics["goals"]
     assert set(m["results"]) == {"rgb", "mask", "depth", "s2"}
     instances = ["rice", *m["unseen_instances"]]
     assert len(m["unseen_instances"]) >= 2 and "rice" not in m["unseen_instances"]
@@ -85,6 +88,7 @@ def test_quick_runs_end_to_end(tmp_path: Path) -> None:
         assert all(v >= 0 for v in r["offline_mse"].values())
         p = m["policies"][name]
         assert p["train_ci"][0] <= p["train_success"] <= p["train_ci"][1]
+        assert p["offline_mse_train"] == r["offline_mse"]["rice"]
     assert set(m["goals"]) == {
         "s2_unseen_within_10_points",
         "s2_unseen_at_least_80",

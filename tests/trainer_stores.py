@@ -15,18 +15,14 @@ from pathlib import Path
 import torch
 
 from pipeline.config import (
-    AssembleStage,
     DepthConfig,
-    DepthStage,
     Hdf5SourceConfig,
     ModelsConfig,
-    RayConfig,
+    Params,
     SegmentConfig,
-    SegmentStage,
+    VariantConfig,
 )
-from pipeline.derived.assemble import build_dataset
-from pipeline.derived.depth import build_depth
-from pipeline.derived.segment import build_masks
+from pipeline.derived.chain import build_variant
 from pipeline.derived.tasks import LocalExecutor
 from pipeline.samples.hdf5 import write_sample_hdf5
 from pipeline.sources import import_source
@@ -63,12 +59,15 @@ class Stores:
 def build(root: Path, tiny: Path) -> Stores:
     """sample HDF5 -> import -> depth -> masks -> dataset, for rice (4 demos) and cereal (2)."""
     shutil.copytree(tiny, root / "weights")
-    models = ModelsConfig(dir="weights")
+    variants = {v: VariantConfig(source, prompt) for v, (source, prompt, _) in VARIANTS.items()}
+    params = Params(
+        models=ModelsConfig(dir="weights"), depth=DEPTH, segment=SEGMENT, variants=variants
+    )
     cwd, threads = os.getcwd(), torch.get_num_threads()
     os.chdir(root)
     torch.set_num_threads(1)  # as the trainer's tests run: features then match bit for bit
     try:
-        for variant, (source, prompt, demos) in VARIANTS.items():
+        for variant, (source, _, demos) in VARIANTS.items():
             raw = Path("data/raw") / f"{source}.hdf5"
             write_sample_hdf5(raw, instance=variant, demos=demos, seed=7, frames=FRAMES)
             imported = Path("data/imported") / f"{source}.zarr"
@@ -76,14 +75,10 @@ def build(root: Path, tiny: Path) -> Stores:
             import_source(Hdf5SourceConfig("hdf5", str(raw), cameras=[CAMERA]), imported)
             depth = Path("data/features") / source / "depth.zarr"
             mask = Path("data/features") / variant / "mask.zarr"
-            for p in (depth, mask, Path("data/datasets/x")):
-                p.parent.mkdir(parents=True, exist_ok=True)
-            ex = LocalExecutor()
-            build_depth(DepthStage(DEPTH, models, RayConfig()), imported, depth, executor=ex)
-            seg = SegmentStage(variant, prompt, None, SEGMENT, models, RayConfig())
-            build_masks(seg, imported, mask, executor=ex)
             dataset = Path("data/datasets") / f"{variant}.zarr"
-            build_dataset(AssembleStage(variant, prompt, None), imported, depth, mask, dataset)
+            for p in (depth, mask, dataset):
+                p.parent.mkdir(parents=True, exist_ok=True)
+            build_variant(params, variant, imported, depth, mask, dataset, executor=LocalExecutor())
     finally:
         os.chdir(cwd)
         torch.set_num_threads(threads)
