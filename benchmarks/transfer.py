@@ -126,8 +126,9 @@ def build_dataset(
     size: Size,
     features: str,
     models_dir: Path | None,
-) -> Path:
-    """Sample file -> imported store -> depth and mask stores -> dataset, as the stages do."""
+) -> tuple[Path, bool]:
+    """Sample file -> imported store -> depth and mask stores -> dataset, as the stages do;
+    with whether smoke (randomly initialised) models made its features."""
     from pipeline.derived.chain import build_variant
     from pipeline.derived.tasks import LocalExecutor
     from pipeline.samples.hdf5 import write_sample_hdf5
@@ -155,11 +156,11 @@ def build_dataset(
         "benchmarks/transfer.py",
     )
     depth, mask = work / f"features/{variant}/depth.zarr", work / f"features/{variant}/mask.zarr"
-    build_variant(
+    reports = build_variant(
         params, variant, imported, depth, mask, out, executor=LocalExecutor(), force=True,
         origin="benchmarks/transfer.py",
     )  # fmt: skip
-    return out
+    return out, any(r.smoke for r in reports)
 
 
 # -- one policy: train, offline error, closed loop ------------------------------------------------
@@ -323,9 +324,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     feats = (size, args.features, args.models_dir)
     try:
-        train_ds = build_dataset(work, "train", train, size.train_demos, TRAIN_SEED, *feats)
+        train_ds, smoke = build_dataset(work, "train", train, size.train_demos, TRAIN_SEED, *feats)
         evals = {
-            inst: build_dataset(work, inst, inst, size.eval_demos, EVAL_DEMO_SEED, *feats)
+            inst: build_dataset(work, inst, inst, size.eval_demos, EVAL_DEMO_SEED, *feats)[0]
             for inst in [train, *unseen]
         }
     except S2Error as exc:
@@ -333,6 +334,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     data_s = time.perf_counter() - t0
     print(f"data: {data_s:.0f} s", flush=True)
+    if smoke:
+        print("SMOKE MODELS (randomly initialised): these features and results are NOT meaningful")
     jobs = [
         Job(name, obs, size, train_ds, evals, [train, *unseen], work / f"models/{name}",
             args.features, args.models_dir, max(1, args.threads))
@@ -374,11 +377,13 @@ def main(argv: list[str] | None = None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     metrics = {  # what `dvc metrics show` shows: the goals and each policy's summary
         "features": args.features,
+        "smoke_models": smoke,
         "train_instance": train,
         **summary,
     }
     details = {
         "features": args.features,
+        "smoke_models": smoke,
         "train_instance": train,
         "unseen_instances": unseen,
         "size": asdict(size),

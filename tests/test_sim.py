@@ -74,7 +74,7 @@ def test_recorded_and_closed_loop_frames_agree_pixel_for_pixel(gt_dataset: dict[
         ScoopEnv().render()
 
 
-def _policy(dataset: Path, out: Path, obs: list[str], steps: int = 2) -> S2Policy:
+def _policy(dataset: Path, out: Path, obs: list[str], steps: int = 2, **load: Any) -> S2Policy:
     torch.set_num_threads(1)
     cfg = parse_section(
         ExperimentConfig,
@@ -94,7 +94,7 @@ def _policy(dataset: Path, out: Path, obs: list[str], steps: int = 2) -> S2Polic
     )
     data = load_experiment(cfg, dataset=dataset, name="t")
     train(cfg, data, out, name="t")
-    return S2Policy.load(out, features=False)
+    return S2Policy.load(out, **{"features": False, **load})
 
 
 def test_observations_in_closed_loop_are_the_datasets_rows(
@@ -121,6 +121,48 @@ def test_observations_in_closed_loop_are_the_datasets_rows(
     rgb = _policy(gt_dataset["dataset"], tmp_path / "rgb", ["rgb"])
     frame = env.reset(1, "rice")
     np.testing.assert_array_equal(Observer(rgb, "rice")(frame), frame.images[CAM])
+
+
+def test_a_policy_on_model_built_features_sees_its_models_in_closed_loop(
+    tiny: Path, tmp_path: Path
+) -> None:
+    """`--features models`: the dataset's masks and depth come from (tiny) Grounded-SAM2 and
+    Depth-Anything-V2; in the simulator the policy's own models see the rendered frame, and
+    the channels equal the dataset's rows bit for bit (one frame per batch, one thread)."""
+    torch.set_num_threads(1)
+    write_sample_hdf5(tmp_path / "rice.hdf5", demos=2, seed=0, frames=10, cameras=[CAM], size=SIZE)
+    import_hdf5(tmp_path / "rice.hdf5", tmp_path / "rice.zarr")
+    params = parse_params(
+        {
+            "models": {"dir": str(tiny)},
+            "sources": {"rice": {"kind": "hdf5", "path": "x"}},
+            "variants": {"rice": {"source": "rice", "prompt": "rice. bowl."}},
+            "depth": {"batch_size": 1},
+            "segment": {"box_threshold": 0.0, "max_detections": 2, "batch_size": 1},
+            "ray": {"enabled": False},
+        }
+    )
+    paths = [tmp_path / f for f in ("rice.zarr", "d.zarr", "m.zarr", "ds.zarr")]
+    build_variant(params, "rice", *paths)
+    ds = Store(paths[3])
+    z = ds.array(schema.spatial_semantic_key(f"{CAM}_image"))[ds.episode_slice(1)]
+    actions = ds.array("action")[ds.episode_slice(1)]
+    assert z[:, 0].any() and z[:, 1].any()  # the tiny detector found boxes; depth varies
+    models = params.models
+    policy = _policy(paths[3], tmp_path / "s2", ["mask", "depth"], models=models, features=True)
+    observe = Observer(policy, "cereal")
+    assert observe.prompt == "cereal. bowl."
+    observe = Observer(policy, "rice")
+    env = ScoopEnv([CAM], SIZE)
+    frame = env.reset(1, "rice")
+    for t, action in enumerate(actions):
+        np.testing.assert_array_equal(observe(frame), z[t])
+        frame = env.step(action)
+    results = rollouts(policy, "lentils", [7], size=SIZE, max_steps=8)
+    assert results[0].steps == 8  # it ran on the models' features (a 2-step policy fails)
+    blind = S2Policy.load(tmp_path / "s2", features=False)
+    with pytest.raises(ValueError, match=r"model-built features: load it with its models"):
+        Observer(blind, "rice")
 
 
 def test_rollouts_are_batched_and_deterministic(

@@ -70,7 +70,8 @@ def test_quick_runs_end_to_end(tmp_path: Path) -> None:
     )
     assert res.returncode == 0, res.stderr[-3000:]
     metrics = json.loads(out.read_text())  # dvc metrics show: the goals and the summaries
-    assert set(metrics) == {"features", "train_instance", "policies", "goals"}
+    assert set(metrics) == {"features", "smoke_models", "train_instance", "policies", "goals"}
+    assert metrics["smoke_models"] is False  # ground truth
     m = json.loads((tmp_path / "w" / "results.json").read_text())  # everything
     assert m["features"] == "ground_truth" and m["train_instance"] == "rice"
     assert m["policies"] == metrics["policies"] and m["goals"] == metrics["goals"]

@@ -175,17 +175,22 @@ class S2Policy:
         want = (self.spec.n_obs_steps, *self.data["frame_hw"], 3)
         if frames.shape != want or frames.dtype != np.uint8:
             raise ValueError(f"frames must be {want} uint8 RGB, got {frames.shape} {frames.dtype}")
-        if self.obs == ["rgb"]:
-            return frames
+        return frames if self.obs == ["rgb"] else self.encode(frames)
+
+    def encode(self, frames: np.ndarray, prompt: str | None = None) -> np.ndarray:
+        """Any number of RGB frames (N, H, W, 3) uint8 -> their mask and/or depth channels
+        (N, C, H, W) float16 as the stores quantise them, with `prompt` (default the policy's:
+        a simulator names each instance's granules)."""
         if self.encoder is None or self.prompt is None:
             raise RuntimeError("this S2Policy was loaded with features=False")
+        prompt = check_prompt(prompt, "prompt") if prompt else self.prompt
         if self.obs == ["mask", "depth"]:
-            return self.encoder.observation(frames, self.prompt)
+            return self.encoder.observation(frames, prompt)
         # One channel: compute only it, quantised as the stores do.
         mask = np.zeros(frames.shape[:3], np.uint8)
         depth = np.zeros(frames.shape[:3], np.float16)
         if "mask" in self.obs:
-            mask = stored_mask(self.encoder.masks(frames, self.prompt).mask)
+            mask = stored_mask(self.encoder.masks(frames, prompt).mask)
         else:
             depth = stored_depth(self.encoder.depth(frames))
         return spatial_semantic(mask, depth)[:, [0 if self.obs == ["mask"] else 1]]

@@ -11,8 +11,9 @@ observations of every episode still running as one batch, so a 50-episode evalua
 about as many network calls as one episode; each episode then executes its `n_action_steps`
 actions, stopping early on success. Observations are made exactly as the training data was:
 RGB frames for an RGB policy; otherwise the mask and depth channels from the scene's ground
-truth through `pipeline.ground_truth.GroundTruthEncoder` (the ground-truth stages' own code),
-with the prompt naming this instance's granules, quantised as the stores keep them.
+truth through `pipeline.ground_truth.GroundTruthEncoder` (the ground-truth stages' own code), or
+for a policy trained on model-built features, its models on the rendered frames, with the
+prompt naming this instance's granules, quantised as the stores keep them.
 Results are deterministic for a given policy, seeds and instance.
 """
 
@@ -112,30 +113,43 @@ def instance_prompt(instance: str, prompt: str) -> str:
 
 class Observer:
     """What the policy sees of a frame, as its training store held it: (C, H, W) float16
-    channels or (H, W, 3) uint8 RGB of the training camera."""
+    channels or (H, W, 3) uint8 RGB of the training camera. Channels come from where the
+    training dataset's came from: the scene's ground truth (`GroundTruthEncoder`), or the
+    policy's own models on the rendered RGB frame (`S2Policy.encode`, loaded with features)."""
 
     def __init__(self, policy: S2Policy, instance: str, prompt: str | None = None) -> None:
         data = policy.data
         self.obs = list(data["obs"])
         self.camera = schema.camera_base(str(data["camera"]))
-        self.rgb = self.obs == ["rgb"]
+        self.policy: S2Policy | None = None
         self.encoder: GroundTruthEncoder | None = None
         self.prompt = ""
-        if not self.rgb:
-            feats = data.get("features") or {}
-            depth = parse_section(DepthConfig, feats.get("depth") or {}, "checkpoint: depth")
-            seg = parse_section(SegmentConfig, feats.get("segment") or {}, "checkpoint: segment")
-            if "ground_truth" not in (depth.method, seg.method):
-                raise ValueError(
-                    "this policy was trained on model-built features; the simulator gives "
-                    "ground truth only: build its dataset with segment.method and "
-                    "depth.method ground_truth"
-                )
-            self.prompt = instance_prompt(instance, prompt or str(feats.get("prompt")))
+        if self.obs == ["rgb"]:
+            return
+        feats = data.get("features") or {}
+        depth = parse_section(DepthConfig, feats.get("depth") or {}, "checkpoint: depth")
+        seg = parse_section(SegmentConfig, feats.get("segment") or {}, "checkpoint: segment")
+        self.prompt = instance_prompt(instance, prompt or str(feats.get("prompt")))
+        methods = {depth.method, seg.method}
+        if methods == {"ground_truth"}:
             self.encoder = GroundTruthEncoder(scene.class_names(instance), seg, depth)
             self.channels = [list(schema.CHANNELS).index(c) for c in self.obs]
+        elif "ground_truth" in methods:
+            raise ValueError(
+                f"this policy's dataset mixes depth.method {depth.method} and segment.method "
+                f"{seg.method}; the simulator makes both channels one way: rebuild it with one"
+            )
+        elif policy.encoder is None:
+            raise ValueError(
+                "this policy was trained on model-built features: load it with its models "
+                "(S2Policy.load(..., features=True, models=...)) to run it in the simulator"
+            )
+        else:
+            self.policy = policy
 
     def __call__(self, frame: scene.Frame) -> np.ndarray:
+        if self.policy is not None:
+            return self.policy.encode(frame.images[self.camera][None], self.prompt)[0]
         if self.encoder is None:
             return frame.images[self.camera]
         z = self.encoder.observation(
