@@ -84,7 +84,13 @@ class RayCluster:
         return mine
 
     def stop(self) -> None:
-        procs = self._procs()
+        """Terminate the cluster's daemons and their children: the dashboard and runtime-env
+        agents rename themselves (`ray::DashboardAgent`) and carry no mark of their own."""
+        family = {p.pid: p for p in self._procs()}
+        for p in list(family.values()):
+            with contextlib.suppress(psutil.NoSuchProcess):
+                family.update((c.pid, c) for c in p.children(recursive=True))
+        procs = list(family.values())
         for p in procs:
             with contextlib.suppress(psutil.NoSuchProcess):
                 p.terminate()
