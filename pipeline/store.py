@@ -518,6 +518,12 @@ class Store:
             return [c for c in listed if c in found] + [c for c in found if c not in listed]
         return found
 
+    def vectors(self) -> list[str]:
+        """Per-frame vectors, (T,) or (T, D) under data/: actions and proprioception, never a
+        camera's frames or the per-frame maps an import may carry (a simulator's depth or
+        segmentation)."""
+        return [k for k in self.data_keys() if self.array(k).ndim <= 2]
+
     def episode(self, i: int, keys: Sequence[str]) -> dict[str, np.ndarray]:
         """Episode `i` of each array in `keys`, one contiguous read per array."""
         if not 0 <= i < self.n_episodes:

@@ -219,13 +219,7 @@ def open_source(
         key = schema.spatial_semantic_key(cam)
         channels = [list(schema.CHANNELS).index(c) for c in obs]
     else:
-        # Vectors only, as assemble keeps them: a simulator's per-frame maps (ground-truth
-        # depth, segmentation) are not low-dim observations.
-        have = [
-            k
-            for k in store.data_keys()
-            if k not in cameras and k != "action" and store.array(k).ndim <= 2
-        ]
+        have = [k for k in store.vectors() if k != "action"]  # the vectors assemble keeps
         key, channels = cam, None
     keys = list(have if lowdim is None else lowdim)
     if missing := [k for k in keys if k not in have]:

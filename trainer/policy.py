@@ -230,11 +230,15 @@ class S2Policy:
     ) -> np.ndarray:
         """The action chunk from images as the training store holds them (what `observation`
         returns, or a dataset's own rows) and raw low-dim: (n_action_steps, A) float32."""
+        return self.predict_batch(np.asarray(images)[None], self.lowdim_vector(lowdim)[None])[0]
+
+    def predict_batch(self, images: np.ndarray, lowdim: np.ndarray) -> np.ndarray:
+        """Several observations in one network call: images (B, To, ...) as the store holds
+        them, raw low-dim (B, To, D) -> (B, n_action_steps, A) in the demonstrations' units."""
         rgb = self.obs == ["rgb"]
         x = model_images(resize_frames(np.asarray(images), self.spec.image_hw, rgb), rgb)
-        low = self.normalizer.lowdim(torch.from_numpy(self.lowdim_vector(lowdim)))
-        actions = self.act(x[None], low[None])[0]
-        return self.normalizer.action.inverse(self.executed(actions)).numpy()
+        low = self.normalizer.lowdim(torch.from_numpy(np.asarray(lowdim, np.float32)))
+        return self.normalizer.action.inverse(self.executed(self.act(x, low))).numpy()
 
     def predict(
         self, frames: np.ndarray, lowdim: Mapping[str, np.ndarray] | np.ndarray | None = None

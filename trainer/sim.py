@@ -24,7 +24,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 from tqdm import tqdm
 
 from pipeline import schema
@@ -32,7 +31,6 @@ from pipeline.config import DepthConfig, SegmentConfig, parse_section
 from pipeline.features import normalize_prompt, prompt_classes
 from pipeline.ground_truth import GroundTruthEncoder
 from pipeline.samples import scene
-from trainer.data import model_images, resize_frames
 from trainer.policy import S2Policy
 
 
@@ -166,16 +164,6 @@ def _lowdim(policy: S2Policy, proprioception: dict[str, np.ndarray]) -> np.ndarr
     return np.concatenate([np.asarray(proprioception[k], np.float32).ravel() for k in keys])
 
 
-def _batch(policy: S2Policy, images: list[np.ndarray], lowdim: list[np.ndarray]) -> np.ndarray:
-    """One policy call for several episodes: (B, n_action_steps, A) actions in their units."""
-    rgb = policy.obs == ["rgb"]
-    frames = resize_frames(np.stack(images), policy.spec.image_hw, rgb)
-    x = model_images(frames, rgb)
-    low = policy.normalizer.lowdim(torch.from_numpy(np.stack(lowdim)))
-    actions = policy.executed(policy.act(x, low))
-    return policy.normalizer.action.inverse(actions).numpy()
-
-
 def rollouts(
     policy: S2Policy,
     instance: str,
@@ -207,7 +195,7 @@ def rollouts(
         while active := [i for i, env in enumerate(envs) if not env.done]:
             images = [np.stack([h[0] for h in history[i]]) for i in active]
             lowdim = [np.stack([h[1] for h in history[i]]) for i in active]
-            actions = _batch(policy, images, lowdim)
+            actions = policy.predict_batch(np.stack(images), np.stack(lowdim))
             for i, chunk_actions in zip(active, actions, strict=True):
                 env = envs[i]
                 for action in chunk_actions:

@@ -67,9 +67,7 @@ def build_dataset(
     depth_cams = list(dep.attrs.get(schema.ATTR_CAMERAS) or [])
     if missing := [c for c in cameras if c not in depth_cams]:
         raise StoreError(f"{depth}: has no depth for camera {missing[0]} (it has {depth_cams})")
-    # Vectors only (actions, proprioception): per-frame maps an import may carry (a simulator's
-    # depth or segmentation) are not low-dim observations.
-    lowdim = [k for k in src.data_keys() if src.array(k).ndim <= 2]
+    lowdim = src.vectors()  # actions and proprioception, not a simulator's per-frame maps
     per_episode: dict[str, list[dict[str, np.ndarray]]] = {k: [] for k in lowdim}
     bar = tqdm(
         total=src.n_frames, desc=f"assemble {cfg.variant}", unit="frame", disable=not progress

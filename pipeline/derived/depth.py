@@ -31,9 +31,9 @@ def build_depth(
     progress: bool = False,
 ) -> StageReport:
     """Write the depth store of the imported store `imported` at `out`."""
-    check_output(out, inputs=[imported], force=force)  # before any model loads
     if cfg.depth.method == "ground_truth":  # the source's own depth maps, no model
         return ground_truth.build_depth(cfg, imported, out, force=force, progress=progress)
+    check_output(out, inputs=[imported], force=force)  # before any model loads
     store = Store(imported, "imported")
     cameras = select_cameras(store, None, "depth")
     encoder = SpatialSemanticEncoder(cfg.models, None, cfg.depth)

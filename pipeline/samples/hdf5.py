@@ -117,10 +117,10 @@ def _observations(
     for cam in cameras:
         obs[f"{cam}_image"] = np.stack([s.frame.images[cam] for s in steps])
         if ground_truth:
-            obs[f"{cam}_depth"] = np.stack([s.frame.depth[cam] for s in steps])[..., None]
-            obs[f"{cam}_segmentation_class"] = np.stack([s.frame.segmentation[cam] for s in steps])[
-                ..., None
-            ].astype(np.int32)
+            depth = np.stack([s.frame.depth[cam] for s in steps])
+            seg = np.stack([s.frame.segmentation[cam] for s in steps])
+            obs[schema.depth_key(cam)] = depth[..., None]
+            obs[schema.segmentation_key(cam, "class")] = seg[..., None].astype(np.int32)
     obs["robot0_eef_pos"] = np.stack([s.eef_pos for s in steps]).astype(np.float64)
     obs["robot0_eef_quat"] = np.stack([s.eef_quat for s in steps]).astype(np.float64)
     obs["robot0_gripper_qpos"] = np.stack([s.gripper_qpos for s in steps]).astype(np.float64)
