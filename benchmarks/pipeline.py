@@ -238,6 +238,10 @@ class Probed:
 
     inner: Task
 
+    @property
+    def batch(self) -> int:
+        return self.inner.batch
+
     def open(self) -> Callable[[WorkItem], Result]:
         run = self.inner.open()
 

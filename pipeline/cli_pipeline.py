@@ -161,13 +161,9 @@ def _params(args: argparse.Namespace) -> Params:
     if getattr(args, "models_dir", None) is not None:
         models = dataclasses.replace(params.models, dir=str(args.models_dir))
         params = dataclasses.replace(params, models=models)
+    if getattr(args, "local", False):  # as `ray.enabled: false`: the stage's own thread rule
+        params = dataclasses.replace(params, ray=dataclasses.replace(params.ray, enabled=False))
     return params
-
-
-def _executor(args: argparse.Namespace) -> Any:
-    from pipeline.derived.tasks import LocalExecutor
-
-    return LocalExecutor() if args.local else None
 
 
 def _cmd_depth(args: argparse.Namespace) -> int:
@@ -180,9 +176,7 @@ def _cmd_depth(args: argparse.Namespace) -> int:
             params, depth=config.parse_section(config.DepthConfig, depth, "options")
         )
     cfg = config.depth_stage(params)
-    report = build_depth(
-        cfg, args.imported, args.out, executor=_executor(args), force=args.force, progress=True
-    )
+    report = build_depth(cfg, args.imported, args.out, force=args.force, progress=True)
     print(f"wrote {args.out} ({report.summary()})")
     return 0
 
@@ -208,9 +202,7 @@ def _cmd_segment(args: argparse.Namespace) -> int:
     cfg = config.SegmentStage(
         args.name, args.prompt, args.camera, segment, params.models, params.ray
     )
-    report = build_masks(
-        cfg, args.imported, args.out, executor=_executor(args), force=args.force, progress=True
-    )
+    report = build_masks(cfg, args.imported, args.out, force=args.force, progress=True)
     print(f"wrote {args.out} ({report.summary()})")
     return 0
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from pipeline import errors
 from pipeline.config import RayConfig
-from pipeline.derived.tasks import Result, Task, WorkItem
+from pipeline.derived.tasks import Result, Task, WorkItem, model_threads
 from pipeline.errors import S2Error
 
 log = logging.getLogger(__name__)
@@ -119,10 +119,8 @@ class RayExecutor:
             self.started = False
 
     def threads(self) -> int:
-        """torch threads per actor: as asked, else this node's cores shared among the actors."""
-        if self.cfg.threads_per_actor is not None:
-            return self.cfg.threads_per_actor
-        return max(1, (os.cpu_count() or 1) // self.cfg.actors)
+        """torch threads per actor: the rule a local run follows too (`model_threads`)."""
+        return model_threads(self.cfg)
 
     def map(self, task: Task, items: Sequence[WorkItem]) -> Iterator[Result]:
         import ray

@@ -296,7 +296,8 @@ class SpatialSemanticEncoder:
     def observation(self, frames: np.ndarray, prompt: str | Sequence[str]) -> np.ndarray:
         """z exactly as an assembled dataset holds it for these frames: (N, 2, H, W) float16,
         through the stores' quantisation (mask to 0..255, depth to float16). A deployed policy
-        calls this, so it sees bit for bit what it was trained on."""
+        calls this, so it sees what it was trained on: bit for bit on the same batches and
+        threads, within a float16 step otherwise (docs/DESIGN.md, "What is reproducible")."""
         frames = _as_frames(frames)
         mask = stored_mask(self.masks(frames, prompt).mask)
         return spatial_semantic(mask, stored_depth(self.depth(frames)))

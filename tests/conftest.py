@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
+import shutil
+import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -23,6 +26,21 @@ REALDATA = Path(os.environ.get("S2_REALDATA", REPO.parent / "shared" / "realdata
 needs_realdata = pytest.mark.skipif(
     not REALDATA.is_dir(), reason=f"{REALDATA} not present (set S2_REALDATA)"
 )
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Ray 2.61 clusters use token authentication by default, and `ray start` refuses to start
+    without a token (only a local `ray.init()` makes one, in ~/.ray). The run gets a token of
+    its own, so it passes on a machine that never ran Ray and leaves ~/.ray untouched; every
+    client (in-process, stage scripts, `dvc repro`) inherits RAY_AUTH_TOKEN_PATH."""
+    if "RAY_AUTH_TOKEN_PATH" in os.environ:
+        return
+    folder = Path(tempfile.mkdtemp(prefix="s2-ray-token-"))
+    token = folder / "auth_token"
+    token.write_text(secrets.token_hex(32))
+    token.chmod(0o600)
+    os.environ["RAY_AUTH_TOKEN_PATH"] = str(token)
+    config.add_cleanup(lambda: shutil.rmtree(folder, ignore_errors=True))
 
 
 @pytest.fixture(autouse=True)

@@ -33,6 +33,7 @@ from pipeline.samples.hdf5 import write_sample_hdf5
 from pipeline.sources.hdf5 import import_hdf5
 from pipeline.store import Store
 from pipeline.variants import add_variant
+from tests.agreement import assert_depth_agrees
 
 CAM = "robot0_eye_in_hand_image"
 LOCAL = LocalExecutor()
@@ -76,11 +77,11 @@ def test_depth_store_holds_the_encoders_depth(imported: Path, built: dict[str, P
     src, depth = Store(imported), Store(built["depth"], "depth")
     assert depth.attrs["cameras"] == [CAM, "robot0_agentview_left_image"]
     enc = SpatialSemanticEncoder(ModelsConfig(dir=str(tiny)), None, DepthConfig())
-    frames = src.array(CAM)[:]
-    want = enc.depth(frames).astype(np.float16)  # per frame, whatever the task cut (5 frames)
     got = depth.array(schema.depth_key(CAM))[:]
-    assert got.dtype == np.float16 and got.shape == frames.shape[:3]
-    np.testing.assert_array_equal(got, want)
+    assert got.dtype == np.float16 and got.shape == (14, 128, 128)
+    for i in range(src.n_episodes):  # the stage batches each episode from its first frame
+        sl = src.episode_slice(i)
+        np.testing.assert_array_equal(got[sl], enc.depth(src.array(CAM)[sl]).astype(np.float16))
     assert depth.episode_names == src.episode_names
     assert depth.attrs["models"]["depth"]["smoke"] is True
     assert depth.attrs["inputs"]["imported"]["source_sha256"] == src.attrs["source"]["sha256"]
@@ -108,16 +109,49 @@ def test_mask_store_holds_fused_masks_and_detections(
 ) -> None:
     src, mask = Store(imported), Store(built["mask"], "mask")
     enc = SpatialSemanticEncoder(ModelsConfig(dir=str(tiny)), SegmentConfig(), None)
-    res = enc.masks(src.array(CAM)[:], "rice. bowl.")
     keys = schema.detection_keys(CAM)
-    np.testing.assert_array_equal(mask.array(schema.mask_key(CAM))[:], stored_mask(res.mask))
-    np.testing.assert_array_equal(mask.array(keys["count"])[:], res.counts)
-    np.testing.assert_array_equal(mask.array(keys["labels"])[:], res.labels)
-    # Boxes in pixels; the stage's 5-frame batches and this 14-frame one round differently.
-    np.testing.assert_allclose(mask.array(keys["boxes"])[:], res.boxes, rtol=0, atol=1e-4)
+    for i in range(src.n_episodes):  # the stage batches each episode from its first frame
+        sl = src.episode_slice(i)
+        res = enc.masks(src.array(CAM)[sl], "rice. bowl.")
+        np.testing.assert_array_equal(mask.array(schema.mask_key(CAM))[sl], stored_mask(res.mask))
+        np.testing.assert_array_equal(mask.array(keys["count"])[sl], res.counts)
+        np.testing.assert_array_equal(mask.array(keys["labels"])[sl], res.labels)
+        np.testing.assert_array_equal(mask.array(keys["boxes"])[sl], res.boxes)
+        np.testing.assert_array_equal(mask.array(keys["scores"])[sl], res.scores)
     assert mask.array(keys["boxes"]).shape == (14, 16, 4)
     assert mask.attrs["prompt"] == "rice. bowl." and mask.attrs["classes"] == ["rice", "bowl"]
     assert mask.attrs["params"]["segment"]["box_threshold"] == 0.35
+
+
+def test_model_stores_do_not_depend_on_how_episodes_are_cut_into_tasks(
+    tmp_path: Path, tiny: Path
+) -> None:
+    """Work items start at whole model batches of their episode, so every frame meets the same
+    batch whatever `ray.frames_per_task` is: the stores are the same bytes (one machine, one
+    thread count), not merely close."""
+    from pipeline.config import depth_stage
+
+    write_sample_hdf5(
+        tmp_path / "r.hdf5", demos=2, seed=4, frames=7, cameras=["robot0_eye_in_hand"], size=48
+    )
+    import_hdf5(tmp_path / "r.hdf5", tmp_path / "r.zarr")
+    arrays: list[dict[str, np.ndarray]] = []
+    for per_task in (1, 3, 64):  # items of 2, 2 and 7 frames: batches [0,2) [2,4) [4,6) [6,7)
+        params = _params(
+            tiny,
+            depth={"batch_size": 2},
+            segment={"batch_size": 2, "box_threshold": 0.0, "max_detections": 3},
+            ray={"enabled": False, "frames_per_task": per_task},
+        )
+        d, m = tmp_path / f"d{per_task}.zarr", tmp_path / f"m{per_task}.zarr"
+        build_depth(depth_stage(params), tmp_path / "r.zarr", d, executor=LOCAL)  # type: ignore[arg-type]
+        build_masks(segment_stage(params, "rice"), tmp_path / "r.zarr", m, executor=LOCAL)  # type: ignore[arg-type]
+        arrays.append({k: Store(p).read(k) for p in (d, m) for k in Store(p).data_keys()})
+    assert arrays[0][schema.mask_key(CAM)].any()  # box threshold 0: the tiny detector finds boxes
+    for other in arrays[1:]:
+        assert other.keys() == arrays[0].keys()
+        for key, value in arrays[0].items():
+            np.testing.assert_array_equal(other[key], value, err_msg=key)
 
 
 def test_dataset_is_self_contained(imported: Path, built: dict[str, Path]) -> None:
@@ -307,7 +341,9 @@ def test_build_commands_match_the_library(
     )
     assert rc == 0 and "2 episodes, 14 frames" in out, err
     key = schema.depth_key(CAM)
-    np.testing.assert_array_equal(
+    # `--local` runs at the stages' thread count (`model_threads`), the fixture at this
+    # process's: the same batches, so equal within the stated tolerance (exact where they match).
+    assert_depth_agrees(
         Store(tmp_path / "d.zarr").array(key)[:], Store(built["depth"]).array(key)[:]
     )
     rc, _, err = run_cli(

@@ -16,6 +16,7 @@ from pipeline.cli import main
 from pipeline.config import DepthConfig, ModelsConfig, SegmentConfig
 from pipeline.features import SpatialSemanticEncoder, fuse_masks, normalize_depth
 from pipeline.store import StoreWriter
+from tests.agreement import assert_depth_agrees, assert_detections_agree, assert_masks_agree
 
 PROMPT = "Rice. Bowl"
 
@@ -47,20 +48,23 @@ def test_z_is_two_channels_in_unit_range(enc: SpatialSemanticEncoder, frames: np
     assert enc(frames[0], PROMPT).shape == (1, 2, 40, 56)  # one (H, W, 3) frame
 
 
-def test_results_do_not_depend_on_batch_size(tiny: Path, frames: np.ndarray) -> None:
+def test_results_agree_across_batch_sizes(tiny: Path, frames: np.ndarray) -> None:
+    """A frame batched with other frames may differ in the last bits (torch's kernels block by
+    batch shape): within the stated tolerance (tests/agreement.py), not bit for bit."""
     results = []
     for bs in (1, 2, 8):
         e = encoder(tiny, batch_size=bs, max_detections=4)
         e.depth_config = DepthConfig(batch_size=bs)
-        results.append((e.masks(frames, PROMPT), e.disparity(frames)))
+        results.append((e.masks(frames, PROMPT), e.depth(frames)))
     (m0, d0), rest = results[0], results[1:]
+    assert m0.counts.all() and d0.any()  # boxes found, depth varies: the comparison means something
     for m, d in rest:
-        np.testing.assert_array_equal(m.counts, m0.counts)
-        np.testing.assert_array_equal(m.labels, m0.labels)
-        np.testing.assert_allclose(m.boxes, m0.boxes, rtol=1e-4, atol=1e-3)
-        np.testing.assert_allclose(m.scores, m0.scores, rtol=1e-5, atol=1e-6)
-        np.testing.assert_array_equal(m.mask, m0.mask)
-        np.testing.assert_allclose(d, d0, rtol=1e-4, atol=1e-6 * np.abs(d0).max())
+        assert_detections_agree(
+            {"count": m.counts, "labels": m.labels, "boxes": m.boxes, "scores": m.scores},
+            {"count": m0.counts, "labels": m0.labels, "boxes": m0.boxes, "scores": m0.scores},
+        )
+        assert_masks_agree(m.mask, m0.mask)
+        assert_depth_agrees(d, d0)
 
 
 @pytest.mark.parametrize("mode", ["binary", "prob"])

@@ -19,6 +19,7 @@ from pipeline.errors import ConfigError
 from pipeline.models.tiny import write_tiny_models
 from pipeline.run_stage import main
 from pipeline.store import Store
+from tests.agreement import assert_spatial_semantic_agrees
 from tests.trainer_stores import CAMERA, Stores
 from trainer.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from trainer.data import load_eval_set, load_experiment
@@ -145,7 +146,9 @@ def test_each_mode_trains_and_evaluates(
     assert report.sets == {k: metrics[k] for k in ("held_out", "cereal")}
     plot = (tmp_path / "p" / "cereal.csv").read_text().splitlines()
     assert plot[0] == "action_step,mse" and len(plot) == 1 + 4  # one row per executed step
-    # The policy's observation of raw frames is the training store's own rows, bit for bit.
+    # The policy's observation of raw frames is the training store's own rows: bit for bit for
+    # RGB; for model channels within the stated tolerance, as two frames batch differently from
+    # the stage's episode batches (tests/agreement.py).
     policy = S2Policy.load(trained[mode], models=stores.models)
     frames = Store(stores.imported("rice")).array(CAMERA)[4:6]
     if mode == "rgb":
@@ -153,7 +156,8 @@ def test_each_mode_trains_and_evaluates(
     else:
         z = Store(stores.dataset("rice")).array(schema.spatial_semantic_key(CAMERA))[4:6]
         channels = {"mask_depth": [0, 1], "mask": [0], "depth": [1]}[mode]
-        np.testing.assert_array_equal(policy.observation(frames), z[:, channels])
+        names = [schema.CHANNELS[c] for c in channels]
+        assert_spatial_semantic_agrees(policy.observation(frames), z[:, channels], names)
 
 
 def test_predict_on_raw_frames_equals_the_policy_on_the_datasets_features(
@@ -173,8 +177,9 @@ def test_predict_on_raw_frames_equals_the_policy_on_the_datasets_features(
         assert live.latency.features_s > 0 and live.latency.sampling_s > 0
         offline = S2Policy.load(trained["mask_depth"], features=False)
         z = dataset.array(schema.spatial_semantic_key(CAMERA))[6:8]
-        np.testing.assert_array_equal(live.observation(frames), z)  # features bit for bit
-        np.testing.assert_array_equal(actions, offline.predict_observation(z, lowdim))
+        seen = live.observation(frames)
+        assert_spatial_semantic_agrees(seen, z)  # the dataset's features, within tolerance
+        np.testing.assert_array_equal(actions, offline.predict_observation(seen, lowdim))
         # Same noise, same chunk: `reset` restarts it; the next call draws new noise.
         live.reset()
         np.testing.assert_array_equal(live.predict(frames, lowdim), actions)

@@ -65,7 +65,7 @@ def build(root: Path, tiny: Path) -> Stores:
     )
     cwd, threads = os.getcwd(), torch.get_num_threads()
     os.chdir(root)
-    torch.set_num_threads(1)  # as the trainer's tests run: features then match bit for bit
+    torch.set_num_threads(1)  # the thread count the trainer's tests run at
     try:
         for variant, (source, _, demos) in VARIANTS.items():
             raw = Path("data/raw") / f"{source}.hdf5"

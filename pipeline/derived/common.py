@@ -16,6 +16,7 @@ from pipeline.derived.tasks import (
     LocalExecutor,
     Result,
     Task,
+    model_threads,
     plan_items,
     run_tasks,
 )
@@ -48,7 +49,7 @@ def executor_for(ray: RayConfig, given: Executor | None) -> Iterator[Executor]:
     """The executor given, else Ray (started here and shut down on the way out, error or not),
     or this process when `ray.enabled` is false."""
     if given is not None or not ray.enabled:
-        yield given if given is not None else LocalExecutor()
+        yield given if given is not None else LocalExecutor(model_threads(ray))
         return
     from pipeline.distributed import RayExecutor
 
@@ -75,7 +76,7 @@ def run_model_stage(
     smoke = bool(attrs.get(schema.ATTR_SMOKE))
     if smoke:
         log.warning("%s: %s", stage, SMOKE_WARNING)
-    items = plan_items(imported, frames_per_task)
+    items = plan_items(imported, frames_per_task, task.batch)
     with StoreWriter(out, kind, force=force, inputs=[imported.path]) as writer:
         run_tasks(
             executor,

@@ -10,6 +10,8 @@ so no two writers ever touch a shard and memory follows one episode, not the dat
 
 from __future__ import annotations
 
+import contextlib
+import os
 import threading
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -19,7 +21,7 @@ import numpy as np
 from tqdm import tqdm
 
 from pipeline import schema
-from pipeline.config import DepthConfig, ModelsConfig, SegmentConfig
+from pipeline.config import DepthConfig, ModelsConfig, RayConfig, SegmentConfig
 from pipeline.features import (
     SpatialSemanticEncoder,
     normalize_depth,
@@ -45,7 +47,12 @@ class WorkItem:
 
 
 class Task(Protocol):
-    """A picklable description of model work; `open` builds the worker where it runs."""
+    """A picklable description of model work; `open` builds the worker where it runs.
+
+    `batch` is the model's batch size: work items are cut at whole batches of it."""
+
+    @property
+    def batch(self) -> int: ...
 
     def open(self) -> Callable[[WorkItem], Result]: ...
 
@@ -56,22 +63,56 @@ class Executor(Protocol):
     def map(self, task: Task, items: Sequence[WorkItem]) -> Iterator[Result]: ...
 
 
+def model_threads(ray: RayConfig) -> int:
+    """torch threads for model work, in a Ray actor and in a local run alike:
+    `ray.threads_per_actor`, else this node's cores shared among `ray.actors`."""
+    if ray.threads_per_actor is not None:
+        return ray.threads_per_actor
+    return max(1, (os.cpu_count() or 1) // ray.actors)
+
+
+@contextlib.contextmanager
+def torch_threads(threads: int | None) -> Iterator[None]:
+    """torch on `threads` threads inside the block (None: as the caller set it), then back."""
+    if threads is None:
+        yield
+        return
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 class LocalExecutor:
-    """Everything in this process, one item after another: tests, and small jobs without Ray."""
+    """Everything in this process, one item after another: tests, and small jobs without Ray.
+
+    `threads`: torch's thread count while it runs (the stages pass `model_threads`, so a local
+    run computes what a Ray actor computes); None keeps the caller's."""
+
+    def __init__(self, threads: int | None = None) -> None:
+        self.threads = threads
 
     def map(self, task: Task, items: Sequence[WorkItem]) -> Iterator[Result]:
-        run = task.open()
-        for item in items:
-            yield run(item)
+        with torch_threads(self.threads):
+            run = task.open()
+            for item in items:
+                yield run(item)
 
 
-def plan_items(store: Store, frames_per_task: int) -> list[WorkItem]:
-    """Each episode as one item, or several of at most `frames_per_task` frames."""
+def plan_items(store: Store, frames_per_task: int, batch: int = 1) -> list[WorkItem]:
+    """Each episode as one item, or several of at most `frames_per_task` frames (rounded down
+    to whole batches of `batch`, one batch at least), each starting a whole number of batches
+    after its episode's first frame: the same batches whatever `frames_per_task` is."""
+    step = max(batch, frames_per_task // batch * batch)
     items = []
     for i in range(store.n_episodes):
         sl = store.episode_slice(i)
-        for start in range(sl.start, sl.stop, frames_per_task):
-            items.append(WorkItem(i, start, min(sl.stop, start + frames_per_task)))
+        for start in range(sl.start, sl.stop, step):
+            items.append(WorkItem(i, start, min(sl.stop, start + step)))
     return items
 
 
@@ -142,6 +183,10 @@ class DepthTask:
     models: ModelsConfig
     depth: DepthConfig
 
+    @property
+    def batch(self) -> int:
+        return self.depth.batch_size
+
     def open(self) -> Callable[[WorkItem], Result]:
         worker = _Worker(
             self.store, self.cameras, SpatialSemanticEncoder(self.models, None, self.depth)
@@ -187,6 +232,10 @@ class SegmentTask:
     models: ModelsConfig
     segment: SegmentConfig
     prompt: str
+
+    @property
+    def batch(self) -> int:
+        return self.segment.batch_size
 
     def open(self) -> Callable[[WorkItem], Result]:
         worker = _Worker(
