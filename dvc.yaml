@@ -11,9 +11,9 @@ stages:
       deps:
         - ${item.path}
         - stages/import_source.py
-        - pipeline/run_stage.py
+        - pipeline/stages/runner.py
         - pipeline/sources
-        - pipeline/store.py
+        - pipeline/store
         - pipeline/schema.py
         - pipeline/config.py
       params:
@@ -31,12 +31,11 @@ stages:
         - data/imported/${key}.zarr
         - ${models.dir}/depth
         - stages/depth.py
-        - pipeline/run_stage.py
-        - pipeline/derived
-        - pipeline/distributed.py
-        - pipeline/features.py
-        - pipeline/models
-        - pipeline/store.py
+        - pipeline/stages/runner.py
+        - pipeline/stages
+        - pipeline/execution
+        - pipeline/features
+        - pipeline/store
         - pipeline/schema.py
         - pipeline/config.py
       params:
@@ -57,12 +56,11 @@ stages:
         - ${models.dir}/detector
         - ${models.dir}/segmenter
         - stages/segment.py
-        - pipeline/run_stage.py
-        - pipeline/derived
-        - pipeline/distributed.py
-        - pipeline/features.py
-        - pipeline/models
-        - pipeline/store.py
+        - pipeline/stages/runner.py
+        - pipeline/stages
+        - pipeline/execution
+        - pipeline/features
+        - pipeline/store
         - pipeline/schema.py
         - pipeline/config.py
       params:
@@ -86,10 +84,9 @@ stages:
         - data/features/${item.source}/depth.zarr
         - data/features/${key}/mask.zarr
         - stages/assemble.py
-        - pipeline/run_stage.py
-        - pipeline/derived/assemble.py
-        - pipeline/stats.py
-        - pipeline/store.py
+        - pipeline/stages/runner.py
+        - pipeline/stages/assemble.py
+        - pipeline/store
         - pipeline/schema.py
         - pipeline/config.py
       params:
@@ -111,14 +108,13 @@ stages:
       deps:
         - data/datasets/${item.variant}.zarr
         - stages/train.py
-        - pipeline/run_stage.py
+        - pipeline/stages/runner.py
         - trainer/stages.py
         - trainer/data.py
         - trainer/model.py
         - trainer/train.py
         - trainer/checkpoint.py
-        - pipeline/stats.py
-        - pipeline/store.py
+        - pipeline/store
         - pipeline/schema.py
         - pipeline/config.py
       params:
@@ -167,10 +163,10 @@ stages:
         - models/${key}
         - data/datasets
         - stages/evaluate.py
-        - pipeline/run_stage.py
+        - pipeline/stages/runner.py
         - trainer
-        - pipeline/features.py
-        - pipeline/store.py
+        - pipeline/features
+        - pipeline/store
         - pipeline/schema.py
         - pipeline/config.py
       params:

@@ -27,9 +27,9 @@ import torch
 
 from pipeline.config import DepthConfig, ModelsConfig, SegmentConfig
 from pipeline.features import SpatialSemanticEncoder
-from pipeline.models.grounded_sam2 import frames_nchw, normalize_prompt
-from pipeline.models.loading import SMOKE_MARKER
-from pipeline.models.tiny import marker, save_depth, save_detector, save_segmenter
+from pipeline.features.models.grounded_sam2 import frames_nchw, normalize_prompt
+from pipeline.features.models.loading import SMOKE_MARKER
+from pipeline.features.models.tiny import marker, save_depth, save_detector, save_segmenter
 
 PROMPT = "rice. bowl."
 

@@ -69,17 +69,17 @@ from pipeline.config import (
     SegmentConfig,
     SegmentStage,
 )
-from pipeline.derived.depth import build_depth
-from pipeline.derived.segment import build_masks
-from pipeline.derived.tasks import Executor, Result, Task, WorkItem
-from pipeline.distributed import RayExecutor
-from pipeline.models.depth import DepthAnything
-from pipeline.models.grounded_sam2 import GroundingDino, Sam2, normalize_prompt
-from pipeline.models.loading import ROLES, SMOKE_MARKER, resolve, weights_sha256
-from pipeline.models.tiny import marker, save_depth, save_detector, save_segmenter
+from pipeline.execution import Executor, Result, Task, WorkItem
+from pipeline.execution.ray_executor import RayExecutor
+from pipeline.features.models.depth import DepthAnything
+from pipeline.features.models.grounded_sam2 import GroundingDino, Sam2, normalize_prompt
+from pipeline.features.models.loading import ROLES, SMOKE_MARKER, resolve, weights_sha256
+from pipeline.features.models.tiny import marker, save_depth, save_detector, save_segmenter
 from pipeline.samples.camera import Camera
 from pipeline.samples.hdf5 import write_sample_hdf5
 from pipeline.sources import import_source
+from pipeline.stages.depth import build_depth
+from pipeline.stages.segment import build_masks
 from pipeline.store import Store
 
 REPO = Path(__file__).resolve().parents[1]
@@ -577,7 +577,7 @@ def params_text(depth: DepthConfig, seg: SegmentConfig) -> str:
 
 
 def make_repo(work: Path, h5: Path, models: Path, depth: DepthConfig, seg: SegmentConfig) -> Path:
-    """A git + DVC repository as tests/test_pipeline.py builds one, with these models."""
+    """A git + DVC repository as tests/stages/test_pipeline.py builds one, with these models."""
     root = work / "repo"
     shutil.rmtree(root, ignore_errors=True)
     root.mkdir()

@@ -129,10 +129,10 @@ def build_dataset(
 ) -> tuple[Path, bool]:
     """Sample file -> imported store -> depth and mask stores -> dataset, as the stages do;
     with whether smoke (randomly initialised) models made its features."""
-    from pipeline.derived.chain import build_variant
-    from pipeline.derived.tasks import LocalExecutor
+    from pipeline.execution import LocalExecutor
     from pipeline.samples.hdf5 import write_sample_hdf5
     from pipeline.sources.hdf5 import import_hdf5
+    from pipeline.stages.chain import build_variant
 
     raw, imported = work / f"raw/{variant}.hdf5", work / f"imported/{variant}.zarr"
     out = work / f"datasets/{variant}.zarr"

@@ -1,9 +1,18 @@
 #!/usr/bin/env bash
 # Lint, type-check and run the test suite. Creates and uses .venv at the repository root.
+#   scripts/test.sh            everything (what CI runs)
+#   scripts/test.sh --fast     lint, types and the tests that need no Ray cluster, no dvc repro
+#                              and no training (under 2 minutes on 2 cores): while you work
+# Other arguments go to pytest (e.g. scripts/test.sh --fast tests/store -x).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/venv.sh
+select=()
+if [ "${1:-}" = "--fast" ]; then
+  shift
+  select=(-m "not slow")
+fi
 .venv/bin/ruff check .
 .venv/bin/ruff format --check .
 .venv/bin/mypy
-.venv/bin/python -m pytest "$@"
+.venv/bin/python -m pytest "${select[@]}" "$@"

@@ -5,12 +5,13 @@
         --out data/datasets/VARIANT.zarr
 
 Reads `variants.<VARIANT>`; as `s2 assemble` does. Errors are one line on stderr, exit status
-2 (pipeline/run_stage.py).
+2 (pipeline/stages/runner.py).
 """
 
 import sys
 
-from pipeline.run_stage import main
+from pipeline.stages.assemble import STAGE
+from pipeline.stages.runner import main
 
 if __name__ == "__main__":
-    sys.exit(main("assemble", doc=__doc__))
+    sys.exit(main(STAGE, doc=__doc__))

@@ -4,12 +4,13 @@
         --out data/features/SOURCE/depth.zarr
 
 Reads `depth.*`, the depth model (`models.depth`, `models.dir`) and `ray.*`; runs on Ray, as
-`s2 depth` does. Errors are one line on stderr, exit status 2 (pipeline/run_stage.py).
+`s2 depth` does. Errors are one line on stderr, exit status 2 (pipeline/stages/runner.py).
 """
 
 import sys
 
-from pipeline.run_stage import main
+from pipeline.stages.depth import STAGE
+from pipeline.stages.runner import main
 
 if __name__ == "__main__":
-    sys.exit(main("depth", doc=__doc__))
+    sys.exit(main(STAGE, doc=__doc__))

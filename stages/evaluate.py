@@ -5,12 +5,12 @@
 
 Reads `experiments.<EXPERIMENT>.eval_on`, `.inference_steps` and `.eval_windows`; evaluates on
 the training variant's held-out episodes and on every episode of each `eval_on` variant.
-Errors are one line on stderr, exit status 2 (pipeline/run_stage.py).
+Errors are one line on stderr, exit status 2 (pipeline/stages/runner.py).
 """
 
 import sys
 
-from pipeline.run_stage import main
+from pipeline.stages.runner import main
 from trainer.stages import EVALUATE_STAGE
 
 if __name__ == "__main__":

@@ -4,12 +4,13 @@
         --out data/features/VARIANT/mask.zarr
 
 Reads `variants.<VARIANT>`, `segment.*`, the detector and segmenter models and `ray.*`; runs on
-Ray, as `s2 segment` does. Errors are one line on stderr, exit status 2 (pipeline/run_stage.py).
+Ray, as `s2 segment` does. Errors are one line on stderr, exit status 2 (pipeline/stages/runner.py).
 """
 
 import sys
 
-from pipeline.run_stage import main
+from pipeline.stages.runner import main
+from pipeline.stages.segment import STAGE
 
 if __name__ == "__main__":
-    sys.exit(main("segment", doc=__doc__))
+    sys.exit(main(STAGE, doc=__doc__))

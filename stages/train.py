@@ -7,12 +7,12 @@
 Reads the training keys of `experiments.<EXPERIMENT>`; `[rgb]` experiments read the camera of
 the imported store the dataset was built from. Writes `checkpoint.pt` into --out, the run's
 summary to --metrics and the loss log to --plot. Errors are one line on stderr, exit status 2
-(pipeline/run_stage.py).
+(pipeline/stages/runner.py).
 """
 
 import sys
 
-from pipeline.run_stage import main
+from pipeline.stages.runner import main
 from trainer.stages import TRAIN_STAGE
 
 if __name__ == "__main__":

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from pipeline.cli import main
-from pipeline.models.tiny import write_tiny_models
+from pipeline.features.models.tiny import write_tiny_models
 from pipeline.samples.hdf5 import write_sample_hdf5
 
 REPO = Path(__file__).resolve().parents[1]

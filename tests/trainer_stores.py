@@ -22,10 +22,10 @@ from pipeline.config import (
     SegmentConfig,
     VariantConfig,
 )
-from pipeline.derived.chain import build_variant
-from pipeline.derived.tasks import LocalExecutor
+from pipeline.execution import LocalExecutor
 from pipeline.samples.hdf5 import write_sample_hdf5
 from pipeline.sources import import_source
+from pipeline.stages.chain import build_variant
 
 CAMERA = "robot0_eye_in_hand_image"
 VARIANTS = {

@@ -29,10 +29,10 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from pipeline import schema, stats
+from pipeline import schema
 from pipeline.config import ExperimentConfig
 from pipeline.errors import ConfigError, StoreError
-from pipeline.store import Store
+from pipeline.store import Store, stats
 
 log = logging.getLogger(__name__)
 

@@ -36,7 +36,7 @@ from pipeline.config import (
     parse_section,
 )
 from pipeline.features import SpatialSemanticEncoder, spatial_semantic, stored_depth, stored_mask
-from pipeline.models.loading import ROLES, Role, resolve_device
+from pipeline.features.models.loading import ROLES, Role, resolve_device
 from trainer.checkpoint import CheckpointError, checkpoint_path, load_checkpoint
 from trainer.data import Normalizer, model_images, resize_frames
 from trainer.model import ModelSpec, PolicyNet, sample_actions

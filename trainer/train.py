@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from pipeline.config import ExperimentConfig, check_experiment, to_dict
 from pipeline.errors import ConfigError
-from pipeline.models.loading import resolve_device
+from pipeline.features.models.loading import resolve_device
 from trainer.checkpoint import FILENAME, CheckpointError, load_checkpoint, save_checkpoint
 from trainer.data import Batch, ExperimentData, WindowSet
 from trainer.model import ModelSpec, PolicyNet, diffusion_loss, make_scheduler

@@ -24,8 +24,8 @@ from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
 from pipeline.errors import StoreError
-from pipeline.outputs import claim_output
 from pipeline.samples.scene import FPS, scoop_episode
+from pipeline.store.outputs import claim_output
 
 IMAGE_TOPIC = "/camera/color/image_raw"
 STATE_TOPIC = "/franka/joint_states"

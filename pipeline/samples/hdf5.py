@@ -17,9 +17,9 @@ import numpy as np
 
 from pipeline import schema
 from pipeline.errors import SourceError
-from pipeline.outputs import claim_output
 from pipeline.samples import scene
 from pipeline.samples.instances import INSTANCES
+from pipeline.store.outputs import claim_output
 
 DESCRIPTION = "s2-pipeline synthetic"
 

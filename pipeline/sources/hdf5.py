@@ -30,11 +30,11 @@ from tqdm import tqdm
 from pipeline import schema
 from pipeline.config import Hdf5SourceConfig, parse_section, to_dict
 from pipeline.errors import SourceError
-from pipeline.outputs import check_output
 from pipeline.sources import hdf5_access as h5
 from pipeline.sources.digest import BackgroundDigests
 from pipeline.sources.nonfinite import NonFinite
 from pipeline.store import StoreWriter
+from pipeline.store.outputs import check_output
 
 log = logging.getLogger(__name__)
 

@@ -47,12 +47,12 @@ from tqdm import tqdm
 from pipeline import schema
 from pipeline.config import BagSourceConfig, parse_section
 from pipeline.errors import ConfigError, S2Error, SourceError, os_error_message
-from pipeline.outputs import check_output
 from pipeline.sources.bag_files import Bag, Stager, find_bags
 from pipeline.sources.digest import BackgroundDigests, combined_sha256
 from pipeline.sources.nonfinite import NonFinite
 from pipeline.sources.resample import Aligner, GapError
 from pipeline.store import StoreWriter
+from pipeline.store.outputs import check_output
 
 log = logging.getLogger(__name__)
 

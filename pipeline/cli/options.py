@@ -1,0 +1,32 @@
+"""What the command groups share: the subparser groups they register into, the `--force`
+help, and the `storage` options of `s2 import hdf5` and `s2 import bags`."""
+
+from __future__ import annotations
+
+import argparse
+import typing
+from typing import Any
+
+from pipeline.config import ImageCodec
+
+Groups = dict[str, Any]  # "top" -> top-level subparsers, "import"/"sample" -> their subparsers
+FORCE_HELP = "replace OUT if it is a store s2-pipeline wrote (anything else is refused)"
+
+
+def add_storage_options(p: argparse.ArgumentParser) -> None:
+    """The `storage` section of a source as options (README: "Storage and codecs")."""
+    p.add_argument(
+        "--images",
+        choices=typing.get_args(ImageCodec),
+        help="how camera frames are stored: jpegxl (default, lossless), zstd or lz4 (lossless), "
+        "h264 (lossy, camera frames only)",
+    )
+    p.add_argument("--crf", type=int, help="h264 quality, 0 (lossless) .. 51 (default 14)")
+    p.add_argument("--chunk-frames", type=int, metavar="N", help="frames per chunk")
+
+
+def storage_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The options `add_storage_options` defines, as a `storage` mapping (unset ones left out,
+    so the section's defaults apply; validated with the section, as params.yaml is)."""
+    given = {"images": args.images, "crf": args.crf, "chunk_frames": args.chunk_frames}
+    return {k: v for k, v in given.items() if v is not None}

@@ -1,0 +1,270 @@
+"""`s2 depth|segment|assemble`, `s2 variant add|list`, `s2 preview`: the variant pipeline by hand.
+
+The three build commands call the same library functions as the depth@, segment@ and assemble@
+DVC stages, with the same sections of params.yaml (`--params`); an option given on the command
+line replaces its key and is validated exactly as params.yaml is. `--local` runs the models in
+this process instead of on Ray.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+from pipeline import config
+from pipeline.cli.options import Groups
+from pipeline.config import Params
+
+
+def _common(p: argparse.ArgumentParser, *, models: bool = True) -> None:
+    p.add_argument(
+        "--params",
+        type=Path,
+        default=Path("params.yaml"),
+        help="params file whose sections to use, if it exists (default params.yaml)",
+    )
+    if models:
+        p.add_argument(
+            "--models-dir",
+            type=Path,
+            help="folder with detector/ segmenter/ depth/ (overrides models.dir)",
+        )
+        p.add_argument(
+            "--local", action="store_true", help="run the models in this process, not on Ray"
+        )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace OUT if it is a store s2-pipeline wrote (anything else is refused)",
+    )
+
+
+def _method(p: argparse.ArgumentParser, section: str) -> None:
+    p.add_argument(
+        "--method",
+        choices=["models", "ground_truth"],
+        help=f"override {section}.method: ground_truth takes the source's own "
+        f"{'depth maps' if section == 'depth' else 'segmentation'} (a simulator's) instead "
+        "of running models",
+    )
+
+
+def register(groups: Groups) -> None:
+    top = groups["top"]
+    p = top.add_parser(
+        "depth",
+        help="Depth-Anything-V2 depth for every frame of an imported store (as depth@<source>)",
+        description="Write a depth store: data/<camera>_depth (T,H,W) float16 in [0, 1] for "
+        "every camera, normalised as depth.normalize says. Uses params.yaml's depth and models "
+        "sections and runs on Ray (ray section, RAY_ADDRESS) unless --local.",
+    )
+    p.add_argument("imported", type=Path, help="an imported store")
+    p.add_argument("out", type=Path, help="the output depth store")
+    _method(p, "depth")
+    _common(p)
+    p.set_defaults(func=_cmd_depth)
+
+    p = top.add_parser(
+        "segment",
+        help="Grounded-SAM2 masks for every frame of an imported store (as segment@<variant>)",
+        description="Write a mask store: data/<camera>_mask (T,H,W) uint8 (z_f x 255) and the "
+        "detections behind it, for the prompt. Uses params.yaml's segment and models sections; "
+        "options override single keys.",
+    )
+    p.add_argument("imported", type=Path, help="an imported store")
+    p.add_argument("out", type=Path, help="the output mask store")
+    p.add_argument("--prompt", required=True, help='classes separated by ".", e.g. "rice. bowl."')
+    p.add_argument("--name", default="adhoc", help="variant name recorded in the store")
+    p.add_argument(
+        "--camera", action="append", metavar="KEY", help="camera (repeatable; default every camera)"
+    )
+    p.add_argument("--box-threshold", type=float, help="override segment.box_threshold")
+    p.add_argument("--text-threshold", type=float, help="override segment.text_threshold")
+    _method(p, "segment")
+    _common(p)
+    p.set_defaults(func=_cmd_segment)
+
+    p = top.add_parser(
+        "assemble",
+        help="build a spatial-semantic dataset from imported, depth and mask stores",
+        description="Write a dataset store (as assemble@<variant>): data/<camera>_spatial_"
+        "semantic (T,2,H,W) float16, mask then depth, low-dim, actions, episode meta, "
+        "normalisation statistics and the provenance of every input.",
+    )
+    p.add_argument("out", type=Path, help="the output dataset store")
+    p.add_argument("--imported", type=Path, required=True)
+    p.add_argument("--depth", type=Path, required=True)
+    p.add_argument("--mask", type=Path, required=True)
+    _common(p, models=False)
+    p.set_defaults(func=_cmd_assemble)
+
+    v = top.add_parser(
+        "variant",
+        help="add or list variants (a source seen through a prompt) in params.yaml",
+        description="A variant is a source seen through a prompt; each has a segment@ and an "
+        "assemble@ stage. `add` edits params.yaml in place, keeping its comments and order.",
+    )
+    sub = v.add_subparsers(dest="kind", required=True, metavar="ACTION")
+    a = sub.add_parser(
+        "add",
+        help="add a variant",
+        description="Add variants.NAME to params.yaml: the source of --from VARIANT (and its "
+        "cameras), or --source S, with a new prompt. Then `dvc repro` runs only its stages.",
+    )
+    a.add_argument("name", help="the new variant's name ([a-z0-9][a-z0-9_-]*)")
+    a.add_argument("--prompt", required=True, help='e.g. "cereal. bowl."')
+    a.add_argument("--from", dest="from_variant", metavar="VARIANT", help="copy its source")
+    a.add_argument("--source", help="a source of params.yaml (wins over --from)")
+    a.add_argument("--camera", action="append", metavar="KEY", help="cameras (repeatable)")
+    a.add_argument("--params", type=Path, default=Path("params.yaml"))
+    a.add_argument("--force", action="store_true", help="replace an existing variant")
+    a.set_defaults(func=_cmd_variant_add)
+    ls = sub.add_parser(
+        "list",
+        help="list variants with their source, prompt and stage status",
+        description="Every variant with its source, prompt and whether its segment@ and "
+        "assemble@ stages are up to date (from `dvc status`).",
+    )
+    ls.add_argument("--params", type=Path, default=Path("params.yaml"))
+    ls.add_argument("--json", action="store_true")
+    ls.add_argument("--no-status", action="store_true", help="skip asking DVC (faster)")
+    ls.set_defaults(func=_cmd_variant_list)
+
+    p = top.add_parser(
+        "preview",
+        help="RGB | mask | depth side by side, for a grid of frames (PNG) or an episode (MP4)",
+        description="Draw what a store holds: RGB, the mask over RGB, and depth, per frame. "
+        "STORE is a dataset (its RGB comes from the imported store it was built from), a mask "
+        "or depth store, or an imported store. A grid of --frames frames to a .png, or with "
+        "--episode N one episode to an .mp4.",
+    )
+    p.add_argument("store", type=Path)
+    p.add_argument("--out", type=Path, required=True, help="OUT.png, or OUT.mp4 with --episode")
+    p.add_argument("--frames", type=int, default=8, help="frames in the grid (default 8)")
+    p.add_argument("--episode", type=int, help="write this episode as a video instead")
+    p.add_argument("--fps", type=float, default=10.0, help="video frame rate (default 10)")
+    p.add_argument("--camera", metavar="KEY", help="camera to show (default: the first)")
+    p.add_argument(
+        "--imported",
+        type=Path,
+        help="the imported store with the RGB frames, when not where the store's provenance says",
+    )
+    p.set_defaults(func=_cmd_preview)
+
+
+def _params(args: argparse.Namespace) -> Params:
+    params = config.load_params(args.params) if args.params.is_file() else Params()
+    if getattr(args, "models_dir", None) is not None:
+        models = dataclasses.replace(params.models, dir=str(args.models_dir))
+        params = dataclasses.replace(params, models=models)
+    if getattr(args, "local", False):  # as `ray.enabled: false`: the stage's own thread rule
+        params = dataclasses.replace(params, ray=dataclasses.replace(params.ray, enabled=False))
+    return params
+
+
+def _cmd_depth(args: argparse.Namespace) -> int:
+    from pipeline.stages.depth import build_depth
+
+    params = _params(args)
+    if args.method is not None:
+        depth = {**config.to_dict(params.depth), "method": args.method}
+        params = dataclasses.replace(
+            params, depth=config.parse_section(config.DepthConfig, depth, "options")
+        )
+    cfg = config.depth_stage(params)
+    report = build_depth(cfg, args.imported, args.out, force=args.force, progress=True)
+    print(f"wrote {args.out} ({report.summary()})")
+    return 0
+
+
+def _cmd_segment(args: argparse.Namespace) -> int:
+    from pipeline.stages.segment import build_masks
+
+    params = _params(args)
+    overrides = {
+        k: v
+        for k, v in (
+            ("box_threshold", args.box_threshold),
+            ("text_threshold", args.text_threshold),
+            ("method", args.method),
+        )
+        if v is not None
+    }
+    segment = config.parse_section(
+        config.SegmentConfig, {**config.to_dict(params.segment), **overrides}, "options"
+    )
+    config.check_name(args.name, "variant")
+    config.check_prompt(args.prompt, "--prompt")
+    cfg = config.SegmentStage(
+        args.name, args.prompt, args.camera, segment, params.models, params.ray
+    )
+    report = build_masks(cfg, args.imported, args.out, force=args.force, progress=True)
+    print(f"wrote {args.out} ({report.summary()})")
+    return 0
+
+
+def _cmd_assemble(args: argparse.Namespace) -> int:
+    from pipeline.stages.assemble import build_dataset
+    from pipeline.store import Store
+
+    mask = Store(args.mask, "mask")
+    cfg = config.AssembleStage(
+        str(mask.attrs.get("variant") or "adhoc"),
+        str(mask.attrs.get("prompt") or ""),
+        mask.attrs.get("params", {}).get("cameras"),
+    )
+    report = build_dataset(
+        cfg, args.imported, args.depth, args.mask, args.out, force=args.force, progress=True
+    )
+    print(f"wrote {args.out} ({report.summary()})")
+    return 0
+
+
+def _cmd_variant_add(args: argparse.Namespace) -> int:
+    from pipeline.variants import add_variant
+
+    entry = add_variant(
+        args.params,
+        args.name,
+        prompt=args.prompt,
+        from_variant=args.from_variant,
+        source=args.source,
+        cameras=args.camera,
+        force=args.force,
+    )
+    print(f"added variants.{args.name} to {args.params}: {json.dumps(entry)}")
+    print(f"`dvc repro` now builds segment@{args.name} and assemble@{args.name}")
+    return 0
+
+
+def _cmd_variant_list(args: argparse.Namespace) -> int:
+    from pipeline.variants import list_variants
+
+    rows = list_variants(args.params, with_status=not args.no_status)
+    if args.json:
+        print(json.dumps([dataclasses.asdict(r) for r in rows], indent=2))
+        return 0
+    width = max((len(r.name) for r in rows), default=4)
+    for r in rows:
+        cams = f" cameras {','.join(r.cameras)}" if r.cameras else ""
+        print(f"{r.name:<{width}}  {r.source}  {r.prompt!r}{cams}  [{r.status}]")
+    return 0
+
+
+def _cmd_preview(args: argparse.Namespace) -> int:
+    from pipeline.preview import PreviewSource, write_mp4, write_png
+
+    if args.frames < 1:
+        raise config.ConfigError(f"--frames is {args.frames}; it must be at least 1")
+    source = PreviewSource(args.store, args.camera, args.imported)
+    if args.episode is not None:
+        n = write_mp4(source, args.out, args.episode, args.fps)
+        print(f"wrote {args.out} (episode {args.episode}, {n} frames, {source.camera})")
+    else:
+        indices = write_png(source, args.out, args.frames)
+        print(f"wrote {args.out} ({len(indices)} frames of {source.camera})")
+    if source.rgb_store is None:
+        print("note: no RGB (the imported store was not found; pass --imported PATH)")
+    return 0

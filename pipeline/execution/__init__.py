@@ -1,0 +1,21 @@
+"""Running work over a store's frames: work items, tasks, executors (this process, or Ray).
+
+Below the stages that use it and above the store: it knows work items and executors, never
+models. `ray_executor` is the only module of the project that imports Ray.
+"""
+
+from pipeline.execution.executors import LocalExecutor, executor_for, model_threads, torch_threads
+from pipeline.execution.work import Executor, Result, Task, WorkItem, plan_items, run_tasks
+
+__all__ = [
+    "Executor",
+    "LocalExecutor",
+    "Result",
+    "Task",
+    "WorkItem",
+    "executor_for",
+    "model_threads",
+    "plan_items",
+    "run_tasks",
+    "torch_threads",
+]

@@ -1,0 +1,340 @@
+"""The spatial-semantic observation z = z_f ⊕ z_d of S²-Diffusion, for datasets and deployment.
+
+`SpatialSemanticEncoder` is the one object that turns RGB frames and a prompt into the mask
+channel (Grounded-SAM2, fused by a pixel-wise max) and the depth channel (Depth-Anything-V2,
+normalised into [0, 1]). The feature stages build datasets with it and a deployed policy calls it
+on live frames, so the two cannot drift apart. Models load lazily, once, on first use.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from pipeline import schema
+from pipeline.config import DepthConfig, ModelsConfig, Params, SegmentConfig, to_dict
+from pipeline.features.models.depth import DepthAnything
+from pipeline.features.models.grounded_sam2 import (
+    Detections,
+    GroundingDino,
+    Sam2,
+    normalize_prompt,
+    prompt_classes,
+)
+from pipeline.features.models.loading import (
+    ResolvedModel,
+    Role,
+    resolve,
+    resolve_device,
+    weights_sha256,
+)
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "MaskResult",
+    "SpatialSemanticEncoder",
+    "fuse_masks",
+    "normalize_depth",
+    "normalize_prompt",
+    "prompt_classes",
+]
+
+SMOKE_WARNING = (
+    "SMOKE MODELS: randomly initialised models (as `s2 models tiny` writes); "
+    "these masks and depth maps are NOT meaningful"
+)
+
+
+@dataclass
+class MaskResult:
+    """Masks and the detections behind them for N frames; detections padded to K.
+
+    `mask` is z_f in [0, 1]. Rows of `boxes` (xyxy frame pixels), `scores` and `labels` (index
+    into `classes`, -1 for none) beyond `counts[i]` are padding (zeros, and -1 for labels).
+    """
+
+    mask: np.ndarray  # (N, H, W) float32
+    boxes: np.ndarray  # (N, K, 4) float32
+    scores: np.ndarray  # (N, K) float32
+    labels: np.ndarray  # (N, K) int16
+    counts: np.ndarray  # (N,) int32
+    classes: list[str]
+    phrases: list[list[str]]
+    per_class: np.ndarray | None = None  # (N, C, H, W) float32, one channel per prompt class
+    box_masks: list[np.ndarray] | None = field(default=None, repr=False)  # (n_i, H, W) each
+
+    def detections(self, i: int) -> Detections:
+        n = int(self.counts[i])
+        return Detections(
+            self.boxes[i, :n],
+            self.scores[i, :n],
+            self.labels[i, :n].astype(np.int64),
+            self.phrases[i],
+        )
+
+    @property
+    def frames_without_detection(self) -> int:
+        return int((self.counts == 0).sum())
+
+
+def box_masks(logits: torch.Tensor, mode: Literal["binary", "prob"]) -> torch.Tensor:
+    """Per-box masks in [0, 1] from frame-size logits: thresholded at 0, or sigmoid."""
+    return (logits > 0).float() if mode == "binary" else torch.sigmoid(logits.float())
+
+
+def fuse_masks(masks: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
+    """z_f(i,j) = max_s z_s(i,j) over per-box masks (n,H,W); all zeros when n = 0."""
+    if len(masks) == 0:
+        return masks.new_zeros(hw)
+    return masks.max(dim=0).values
+
+
+def normalize_depth(
+    disparity: np.ndarray,
+    mode: Literal["frame", "episode"] = "frame",
+    low: float = 0.02,
+    high: float = 0.98,
+    episode_ends: Sequence[int] | None = None,
+) -> np.ndarray:
+    """Robust min-max into [0, 1]: the `low`/`high` quantiles map to 0/1, the rest is clipped.
+
+    `frame`: quantiles per frame. `episode`: per episode, the episodes given by cumulative
+    exclusive `episode_ends` (none given: all of `disparity` is one episode). A constant
+    frame or episode becomes zeros.
+    """
+    x = np.asarray(disparity, dtype=np.float32)
+    if x.ndim != 3:
+        raise ValueError(f"disparity must be (N, H, W), got shape {x.shape}")
+    if not 0.0 <= low < high <= 1.0:
+        raise ValueError(f"need 0 <= low < high <= 1, got low={low}, high={high}")
+    out = np.empty_like(x)
+    if mode == "frame":
+        groups = [slice(i, i + 1) for i in range(len(x))]
+    elif mode == "episode":
+        ends = [len(x)] if episode_ends is None else [int(e) for e in episode_ends]
+        steps = np.diff([0, *ends])
+        if episode_ends is not None and (not ends or ends[-1] != len(x) or (steps <= 0).any()):
+            raise ValueError(f"episode_ends {ends} must increase and end at {len(x)} frames")
+        groups = [slice(a, b) for a, b in zip([0, *ends[:-1]], ends, strict=True)]
+    else:
+        raise ValueError(f"unknown depth normalisation {mode!r}")
+    for g in groups:
+        part = x[g]
+        if part.size == 0:
+            continue
+        lo, hi = (np.float32(v) for v in np.quantile(part, [low, high]))
+        span = hi - lo
+        if not np.isfinite(span) or span <= 0:
+            out[g] = 0.0
+        else:
+            np.clip((part - lo) / span, 0.0, 1.0, out=out[g])
+    return out
+
+
+def stored_mask(mask: np.ndarray) -> np.ndarray:
+    """z_f in [0, 1] as mask stores keep it: uint8 0..255 (binary masks: exactly 0 and 255)."""
+    scaled = np.rint(np.clip(mask, 0.0, 1.0) * schema.MASK_SCALE)
+    return scaled.astype(schema.MASK_DTYPE)
+
+
+def stored_depth(depth: np.ndarray) -> np.ndarray:
+    """z_d in [0, 1] as depth stores keep it (float16)."""
+    return np.asarray(depth).astype(schema.DEPTH_DTYPE)
+
+
+def spatial_semantic(mask: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """A dataset's observation from stored channels: uint8 masks (N,H,W) and float16 depth
+    (N,H,W) -> (N, 2, H, W) float16, mask first (`schema.CHANNELS`)."""
+    z = np.empty((len(mask), 2, *mask.shape[1:]), schema.SPATIAL_SEMANTIC_DTYPE)
+    z[:, 0] = mask / np.float32(schema.MASK_SCALE)
+    z[:, 1] = depth
+    return z
+
+
+def _as_frames(frames: np.ndarray) -> np.ndarray:
+    arr = np.asarray(frames)
+    if arr.ndim == 3:
+        arr = arr[None]
+    if arr.ndim != 4 or arr.shape[-1] != 3 or arr.dtype != np.uint8:
+        raise ValueError(f"frames must be (N, H, W, 3) uint8 RGB, got {arr.shape} {arr.dtype}")
+    return arr
+
+
+class SpatialSemanticEncoder:
+    """RGB frames + prompt → z (N, 2, H, W) float32 in [0, 1]: fused mask, normalised depth."""
+
+    def __init__(
+        self,
+        models: ModelsConfig | None = None,
+        segment: SegmentConfig | None = None,
+        depth: DepthConfig | None = None,
+    ) -> None:
+        self.models_config = models or ModelsConfig()
+        self.segment_config = segment or SegmentConfig()
+        self.depth_config = depth or DepthConfig()
+        self._detector: GroundingDino | None = None
+        self._segmenter: Sam2 | None = None
+        self._depth: DepthAnything | None = None
+        self._resolved: dict[Role, ResolvedModel] = {}
+        self._hashes: dict[Role, str] = {}
+
+    @classmethod
+    def from_params(cls, params: Params) -> SpatialSemanticEncoder:
+        return cls(params.models, params.segment, params.depth)
+
+    # -- models, loaded once on first use ---------------------------------------------------
+
+    def resolved(self, role: Role) -> ResolvedModel:
+        if role not in self._resolved:
+            model = resolve(self.models_config, role)
+            if model.smoke and not any(m.smoke for m in self._resolved.values()):
+                log.warning("%s (first seen: %s at %s)", SMOKE_WARNING, role, model.path)
+            self._resolved[role] = model
+        return self._resolved[role]
+
+    @property
+    def detector(self) -> GroundingDino:
+        if self._detector is None:
+            self._detector = GroundingDino(
+                self.resolved("detector"),
+                resolve_device(self.segment_config.device),
+                self.segment_config.detector_size,
+            )
+        return self._detector
+
+    @property
+    def segmenter(self) -> Sam2:
+        if self._segmenter is None:
+            self._segmenter = Sam2(
+                self.resolved("segmenter"), resolve_device(self.segment_config.device)
+            )
+        return self._segmenter
+
+    @property
+    def depth_model(self) -> DepthAnything:
+        if self._depth is None:
+            self._depth = DepthAnything(
+                self.resolved("depth"), resolve_device(self.depth_config.device)
+            )
+        return self._depth
+
+    def smoke(self, roles: Sequence[Role] = ("detector", "segmenter", "depth")) -> bool:
+        """True when any of `roles` is a tiny smoke model."""
+        return any(self.resolved(r).smoke for r in roles)
+
+    # -- features -----------------------------------------------------------------------------
+
+    def masks(
+        self, frames: np.ndarray, prompt: str | Sequence[str], *, keep_box_masks: bool = False
+    ) -> MaskResult:
+        """Grounded-SAM2 on (N,H,W,3) uint8 frames, in batches of `segment.batch_size`."""
+        frames = _as_frames(frames)
+        cfg = self.segment_config
+        text = normalize_prompt(prompt)
+        classes = prompt_classes(prompt)
+        n, h, w = frames.shape[:3]
+        k = cfg.max_detections
+        fused = np.zeros((n, h, w), np.float32)
+        per_class = np.zeros((n, len(classes), h, w), np.float32) if cfg.per_class else None
+        boxes = np.zeros((n, k, 4), np.float32)
+        scores = np.zeros((n, k), np.float32)
+        labels = np.full((n, k), -1, np.int16)
+        counts = np.zeros(n, np.int32)
+        phrases: list[list[str]] = []
+        kept: list[np.ndarray] | None = [] if keep_box_masks else None
+        for start in range(0, n, cfg.batch_size):
+            batch = frames[start : start + cfg.batch_size]
+            dets = self.detector.detect(
+                batch, text, cfg.box_threshold, cfg.text_threshold, cfg.max_detections
+            )
+            logits = self.segmenter.segment(batch, [d.boxes for d in dets])
+            for j, (det, lg) in enumerate(zip(dets, logits, strict=True)):
+                i = start + j
+                m = box_masks(lg, cfg.fuse_mode)
+                fused[i] = fuse_masks(m, (h, w)).cpu().numpy()
+                if per_class is not None:
+                    lab = torch.from_numpy(det.labels).to(m.device)
+                    for c in range(len(classes)):
+                        per_class[i, c] = fuse_masks(m[lab == c], (h, w)).cpu().numpy()
+                if kept is not None:
+                    kept.append(m.cpu().numpy())
+                counts[i] = len(det)
+                boxes[i, : len(det)] = det.boxes
+                scores[i, : len(det)] = det.scores
+                labels[i, : len(det)] = det.labels
+                phrases.append(det.phrases)
+        return MaskResult(
+            fused, boxes, scores, labels, counts, classes, phrases, per_class, box_masks=kept
+        )
+
+    def disparity(self, frames: np.ndarray) -> np.ndarray:
+        """Raw relative disparity (N,H,W) float32 at frame size, batches of `depth.batch_size`."""
+        frames = _as_frames(frames)
+        bs = self.depth_config.batch_size
+        parts = [
+            self.depth_model.predict(frames[s : s + bs]).cpu().numpy()
+            for s in range(0, len(frames), bs)
+        ]
+        return np.concatenate(parts) if parts else np.zeros((0, *frames.shape[1:3]), np.float32)
+
+    def depth(self, frames: np.ndarray, episode_ends: Sequence[int] | None = None) -> np.ndarray:
+        """z_d (N,H,W) float32 in [0, 1], normalised as `depth.normalize` says.
+
+        With `normalize: episode`, the frames given are one episode unless `episode_ends` says
+        otherwise.
+        """
+        cfg = self.depth_config
+        return normalize_depth(
+            self.disparity(frames), cfg.normalize, cfg.low, cfg.high, episode_ends
+        )
+
+    def __call__(self, frames: np.ndarray, prompt: str | Sequence[str]) -> np.ndarray:
+        """z = z_f ⊕ z_d: (N, 2, H, W) float32 in [0, 1], mask channel first."""
+        frames = _as_frames(frames)
+        return np.stack([self.masks(frames, prompt).mask, self.depth(frames)], axis=1)
+
+    def observation(self, frames: np.ndarray, prompt: str | Sequence[str]) -> np.ndarray:
+        """z exactly as an assembled dataset holds it for these frames: (N, 2, H, W) float16,
+        through the stores' quantisation (mask to 0..255, depth to float16). A deployed policy
+        calls this, so it sees what it was trained on: bit for bit on the same batches and
+        threads, within a float16 step otherwise (docs/DESIGN.md, "What is reproducible")."""
+        frames = _as_frames(frames)
+        mask = stored_mask(self.masks(frames, prompt).mask)
+        return spatial_semantic(mask, stored_depth(self.depth(frames)))
+
+    # -- provenance ---------------------------------------------------------------------------
+
+    def model_provenance(self, role: Role) -> dict[str, Any]:
+        model = self.resolved(role)
+        if role not in self._hashes:
+            self._hashes[role] = weights_sha256(model.path)
+        return {
+            "id": model.id,
+            "revision": model.revision,
+            "weights_sha256": self._hashes[role],
+            "smoke": model.smoke,
+        }
+
+    def provenance(
+        self, roles: Sequence[Role] = ("detector", "segmenter", "depth")
+    ) -> dict[str, Any]:
+        """JSON-able facts for a store's attributes: models (id, revision, weight hash), smoke
+        flag, thresholds and normalisation. Only `roles` are recorded (a depth store: depth)."""
+        models = {r: self.model_provenance(r) for r in roles}
+        prov: dict[str, Any] = {
+            "models": models,
+            "smoke_models": any(m["smoke"] for m in models.values()),
+        }
+        if {"detector", "segmenter"} & set(roles):
+            prov["segment"] = to_dict(self.segment_config)
+        if "depth" in roles:
+            prov["depth"] = to_dict(self.depth_config)
+        if prov["smoke_models"]:
+            prov["warning"] = SMOKE_WARNING
+        return prov

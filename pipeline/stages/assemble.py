@@ -1,0 +1,130 @@
+"""assemble@<variant>: one self-contained spatial-semantic dataset from the three stores.
+
+`data/<camera>_spatial_semantic` (T, 2, H, W) float16: channel 0 the mask z_f, channel 1 the
+depth z_d, both in [0, 1] (`schema.CHANNELS`); every low-dim array and the actions of the
+imported store as they are; episode names, instructions and filter keys; per-episode
+normalisation statistics of actions and low-dim (`pipeline.stats`); and the provenance of every
+input (the recording's sha256, the prompt and thresholds, each model with its weight hash). RGB
+stays in the imported store: the RGB baseline trains from there. A teammate can train from this
+one store without the others.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from pipeline import config, schema
+from pipeline.config import AssembleStage
+from pipeline.errors import StoreError
+from pipeline.features import normalize_prompt
+from pipeline.stages.report import StageReport
+from pipeline.stages.runner import Stage
+from pipeline.store import Store, StoreWriter, stats
+from pipeline.store.outputs import check_output
+
+
+def _check_same_episodes(imported: Store, others: list[Store]) -> None:
+    sha = (imported.attrs.get(schema.ATTR_SOURCE) or {}).get("sha256")
+    for other in others:
+        if not np.array_equal(other.episode_ends, imported.episode_ends):
+            raise StoreError(
+                f"{other.path}: its episodes differ from {imported.path}'s; it was built from "
+                "another import: rebuild it (dvc repro)"
+            )
+        built_from = ((other.attrs.get(schema.ATTR_INPUTS) or {}).get("imported") or {}).get(
+            "source_sha256"
+        )
+        if built_from != sha:
+            raise StoreError(
+                f"{other.path}: built from a recording with sha256 {built_from}, but "
+                f"{imported.path} holds {sha}: rebuild it (dvc repro)"
+            )
+
+
+def build_dataset(
+    cfg: AssembleStage,
+    imported: Path,
+    depth: Path,
+    mask: Path,
+    out: Path,
+    *,
+    force: bool = False,
+    progress: bool = False,
+) -> StageReport:
+    """Write variant `cfg.variant`'s dataset from its imported, depth and mask stores."""
+    check_output(out, inputs=[imported, depth, mask], force=force)
+    src, dep, msk = Store(imported, "imported"), Store(depth, "depth"), Store(mask, "mask")
+    _check_same_episodes(src, [dep, msk])
+    if msk.attrs.get("prompt") != normalize_prompt(cfg.prompt):
+        raise StoreError(
+            f"{mask}: segmented with the prompt {msk.attrs.get('prompt')!r}, but variant "
+            f"{cfg.variant} has {normalize_prompt(cfg.prompt)!r}: rebuild it (dvc repro)"
+        )
+    cameras = list(msk.attrs.get(schema.ATTR_CAMERAS) or [])
+    depth_cams = list(dep.attrs.get(schema.ATTR_CAMERAS) or [])
+    if missing := [c for c in cameras if c not in depth_cams]:
+        raise StoreError(f"{depth}: has no depth for camera {missing[0]} (it has {depth_cams})")
+    lowdim = src.vectors()  # actions and proprioception, not a simulator's per-frame maps
+    per_episode: dict[str, list[dict[str, np.ndarray]]] = {k: [] for k in lowdim}
+    bar = tqdm(
+        total=src.n_frames, desc=f"assemble {cfg.variant}", unit="frame", disable=not progress
+    )
+    with StoreWriter(out, "dataset", force=force, inputs=[imported, depth, mask]) as writer:
+        for i in range(src.n_episodes):
+            rows = src.episode(i, lowdim)
+            m = msk.episode(i, [schema.mask_key(c) for c in cameras])
+            d = dep.episode(i, [schema.depth_key(c) for c in cameras])
+            episode: dict[str, np.ndarray] = {}
+            for cam in cameras:
+                z = np.empty(
+                    (len(rows["action"]), 2, *m[schema.mask_key(cam)].shape[1:]),
+                    schema.SPATIAL_SEMANTIC_DTYPE,
+                )
+                z[:, 0] = m[schema.mask_key(cam)] / np.float32(schema.MASK_SCALE)
+                z[:, 1] = d[schema.depth_key(cam)]
+                episode[schema.spatial_semantic_key(cam)] = z
+            for key in lowdim:
+                episode[key] = rows[key]
+                per_episode[key].append(stats.episode_stats(rows[key]))
+            writer.write_episode(episode)
+            bar.update(len(rows["action"]))
+        bar.close()
+        writer.copy_episode_meta(src)
+        for key, eps in per_episode.items():
+            for stat, values in stats.stack(eps).items():
+                writer.set_meta(schema.stats_key(key, stat), values)
+        models: dict[str, Any] = {
+            **dep.attrs.get(schema.ATTR_MODELS, {}),
+            **msk.attrs.get(schema.ATTR_MODELS, {}),
+        }
+        writer.commit(
+            schema.provenance(
+                params={"variant": cfg.variant, "prompt": cfg.prompt, "cameras": cfg.cameras},
+                source=src.attrs.get(schema.ATTR_SOURCE, {}),
+                inputs={"imported": src.record(), "depth": dep.record(), "mask": msk.record()},
+                models=models,
+                cameras=cameras,
+                channels=list(schema.CHANNELS),
+                lowdim=[k for k in lowdim if k != "action"],
+                variant=cfg.variant,
+                prompt=msk.attrs.get("prompt"),
+                classes=msk.attrs.get("classes"),
+                segment=(msk.attrs.get(schema.ATTR_PARAMS) or {}).get("segment"),
+                depth=(dep.attrs.get(schema.ATTR_PARAMS) or {}).get("depth"),
+            )
+        )
+    smoke = any(bool(m.get("smoke")) for m in models.values())
+    return StageReport(f"assemble {cfg.variant}", out, src.n_episodes, src.n_frames, smoke=smoke)
+
+
+STAGE = Stage(
+    "assemble",
+    "variant",
+    config.assemble_stage,
+    build_dataset,
+    inputs=("imported", "depth", "mask"),
+)

@@ -1,0 +1,90 @@
+"""segment@<variant>: Grounded-SAM2 with the variant's prompt over every frame -> a mask store.
+
+Per camera: `data/<camera>_mask` (T, H, W) uint8 (z_f * 255, the pixel-wise max of the box
+masks) and the detections behind it, padded to `segment.max_detections` (see
+`schema.detection_keys`); `segment.per_class` adds one channel per prompt class. A frame with
+no detection gets an all-zero mask, counted in the report, never an error.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pipeline import config, schema
+from pipeline.config import SegmentStage, check_prompt, to_dict
+from pipeline.execution import Executor, Result, executor_for
+from pipeline.features import SpatialSemanticEncoder, normalize_prompt, prompt_classes
+from pipeline.features.models.loading import absolute
+from pipeline.stages import ground_truth
+from pipeline.stages.common import run_model_stage, select_cameras
+from pipeline.stages.report import StageReport
+from pipeline.stages.runner import Stage
+from pipeline.stages.tasks import SegmentTask
+from pipeline.store import Store
+from pipeline.store.outputs import check_output
+
+
+def build_masks(
+    cfg: SegmentStage,
+    imported: Path,
+    out: Path,
+    *,
+    executor: Executor | None = None,
+    force: bool = False,
+    progress: bool = False,
+) -> StageReport:
+    """Write the mask store of variant `cfg.variant` from the imported store `imported`."""
+    if cfg.segment.method == "ground_truth":  # the source's own segmentation, no model
+        return ground_truth.build_masks(cfg, imported, out, force=force, progress=progress)
+    check_prompt(cfg.prompt, f"variants.{cfg.variant}.prompt")
+    prompt, classes = normalize_prompt(cfg.prompt), prompt_classes(cfg.prompt)
+    check_output(out, inputs=[imported], force=force)  # before any model loads
+    store = Store(imported, "imported")
+    cameras = select_cameras(store, cfg.cameras, f"variants.{cfg.variant}.cameras")
+    encoder = SpatialSemanticEncoder(cfg.models, cfg.segment, None)
+    models = encoder.provenance(("detector", "segmenter"))["models"]
+    task = SegmentTask(
+        str(imported.resolve()), tuple(cameras), absolute(cfg.models), cfg.segment, prompt
+    )
+    attrs = schema.provenance(
+        params={
+            "variant": cfg.variant,
+            "prompt": cfg.prompt,
+            "cameras": cfg.cameras,
+            "segment": to_dict(cfg.segment),
+        },
+        source=store.attrs.get(schema.ATTR_SOURCE, {}),
+        inputs={"imported": store.record()},
+        models=models,
+        cameras=cameras,
+        variant=cfg.variant,
+        prompt=prompt,
+        classes=classes,
+    )
+    empty = dict.fromkeys(cameras, 0)  # frames without a detection, per camera
+    attrs["frames_without_detection"] = empty
+
+    def count(rows: Result) -> None:  # runs in the driver, before the commit
+        for cam in cameras:
+            empty[cam] += int((rows[schema.detection_keys(cam)["count"]] == 0).sum())
+
+    with executor_for(cfg.ray, executor) as ex:
+        report = run_model_stage(
+            stage=f"segment {cfg.variant}",
+            kind="mask",
+            imported=store,
+            out=out,
+            task=task,
+            frames_per_task=cfg.ray.frames_per_task,
+            executor=ex,
+            attrs=attrs,
+            observe=count,
+            force=force,
+            progress=progress,
+        )
+    for cam, n in empty.items():
+        report.counts[f"{cam} frames without detection"] = n
+    return report
+
+
+STAGE = Stage("segment", "variant", config.segment_stage, build_masks, inputs=("imported",))

@@ -1,0 +1,315 @@
+"""Reading schema-v1 stores: `Store`, and what it checks before and while it reads.
+
+At open, everything the metadata can tell is checked, so a damaged or hand-edited store is
+refused with one line before any frame is read: `meta/episode_ends` is one-dimensional,
+integer, strictly increasing and ends exactly where every `data/` array does; episode names and
+instructions have one entry per episode; filter keys name existing episodes; the `cameras`
+attribute is a list of names; kinds and versions it does not know are refused. Every read is
+guarded: a read that fails is damage ("rebuild it"), or replacement when the identity of the
+store's `zarr.json` changed meanwhile (`pipeline.store.identity`), never old and new frames mixed.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numpy as np
+import zarr
+from zarr.errors import ZarrUserWarning
+
+from pipeline import schema
+from pipeline.errors import StoreError
+from pipeline.store.identity import first_line, identity, replaced_message
+
+T = TypeVar("T")
+
+
+class Store:
+    """A schema-v1 store opened for reading.
+
+    Its structure is checked at open and every read checks that the store was not replaced
+    meanwhile (`pipeline.store.identity`); damage and replacement are `StoreError`s.
+    """
+
+    def __init__(self, path: str | Path, kind: str | None = None) -> None:
+        self.path = Path(path)
+        if not (self.path / "zarr.json").is_file():
+            reason = "it does not exist" if not self.path.exists() else "no zarr.json"
+            raise StoreError(f"{self.path}: not a zarr store ({reason})")
+        self._identity = identity(self.path)
+        try:
+            self.group = zarr.open_group(self.path, mode="r")
+            self.attrs: dict[str, Any] = dict(self.group.attrs)
+        except Exception as exc:  # zarr raises many types for a damaged store
+            raise StoreError(
+                f"{self.path}: cannot open as zarr v3 ({first_line(exc)}); the "
+                "store is damaged: rebuild it"
+            ) from None
+        found = self.attrs.get(schema.ATTR_SCHEMA)
+        why = schema.check_kind(found, self.attrs.get(schema.ATTR_VERSION))
+        if why:
+            raise StoreError(f"{self.path}: cannot read a store of {why}")
+        if kind is not None and found != kind:
+            raise StoreError(f"{self.path}: is a {found!r} store; expected a {kind!r} store")
+        self.kind: str = str(found)
+        self.generation = self.attrs.get(schema.ATTR_GENERATION)
+        missing = [
+            n
+            for n in (schema.EPISODE_ENDS, *schema.required_arrays(self.kind, self.attrs))
+            if not self._has(n)
+        ]
+        if missing:
+            raise StoreError(f"{self.path}: {found} store lacks {', '.join(missing)}")
+        self.episode_ends: np.ndarray = _check_episode_ends(self, self.read(schema.EPISODE_ENDS))
+        _validate(self)
+
+    def _has(self, name: str) -> bool:
+        return _guarded(self, name, lambda: name in self.group)
+
+    def check_current(self) -> None:
+        """Raise if the store at `path` is no longer the one opened (it was replaced)."""
+        if identity(self.path) != self._identity:
+            raise StoreError(replaced_message(self.path, self.generation))
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.episode_ends)
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.episode_ends[-1]) if len(self.episode_ends) else 0
+
+    def array(self, name: str) -> zarr.Array:
+        """An array by its full name (`data/action`) or its name under data/ (`action`)."""
+        key = name if "/" in name else f"{schema.DATA}/{name}"
+        node = _guarded(self, f"the metadata of {key}", lambda: self.group.get(key))
+        if not isinstance(node, zarr.Array):
+            raise StoreError(f"{self.path}: no array {key}; it has {', '.join(self.data_keys())}")
+        return node
+
+    def read(self, name: str) -> np.ndarray:
+        """The whole of a (small) array, e.g. one under meta/."""
+        arr = self.array(name)
+        return _guarded(self, name, lambda: np.asarray(arr[...]))
+
+    def read_rows(self, name: str, rows: slice) -> np.ndarray:
+        """Rows of an array, checked: a damaged chunk or a replaced store is a StoreError."""
+        arr = self.array(name)
+        return _guarded(
+            self, f"{arr.path}[{rows.start}:{rows.stop}]", lambda: np.asarray(arr[rows])
+        )
+
+    def data_keys(self) -> list[str]:
+        def keys() -> list[str]:
+            data = self.group.get(schema.DATA)
+            return sorted(data.array_keys()) if isinstance(data, zarr.Group) else []
+
+        return _guarded(self, "the list of arrays", keys)
+
+    def meta_strings(self, name: str) -> list[str]:
+        if not self._has(name):
+            return [""] * self.n_episodes
+        return [str(s) for s in self.read(name)]
+
+    @property
+    def episode_names(self) -> list[str]:
+        return self.meta_strings(schema.EPISODE_NAME)
+
+    def filter_keys(self) -> dict[str, list[int]]:
+        prefix = schema.FILTER_PREFIX.rstrip("/")
+        node = _guarded(self, prefix, lambda: self.group.get(prefix))
+        if not isinstance(node, zarr.Group):
+            return {}
+        out = {}
+        for k in _guarded(self, prefix, lambda: sorted(node.array_keys())):
+            values = self.read(f"{schema.FILTER_PREFIX}{k}")
+            if values.ndim != 1 or values.dtype.kind not in "iu":
+                raise StoreError(
+                    f"{self.path}: {schema.FILTER_PREFIX}{k} is {values.dtype} {values.shape}; "
+                    "expected episode indices: the store is damaged, rebuild it"
+                )
+            out[k] = [int(i) for i in values]
+        return out
+
+    def episode_slice(self, i: int) -> slice:
+        start = int(self.episode_ends[i - 1]) if i > 0 else 0
+        return slice(start, int(self.episode_ends[i]))
+
+    def cameras(self) -> list[str]:
+        """Camera arrays: uint8 (T, H, W, 3) under data/, in the order the store lists them."""
+        listed = self.attrs.get(schema.ATTR_CAMERAS)
+        keys = self.data_keys()
+        found = [
+            k
+            for k in keys
+            if (a := self.array(k)).ndim == 4 and a.shape[-1] == 3 and a.dtype == np.uint8
+        ]
+        if isinstance(listed, list) and self.kind == "imported":
+            return [c for c in listed if c in found] + [c for c in found if c not in listed]
+        return found
+
+    def vectors(self) -> list[str]:
+        """Per-frame vectors, (T,) or (T, D) under data/: actions and proprioception, never a
+        camera's frames or the per-frame maps an import may carry (a simulator's depth or
+        segmentation)."""
+        return [k for k in self.data_keys() if self.array(k).ndim <= 2]
+
+    def episode(self, i: int, keys: Sequence[str]) -> dict[str, np.ndarray]:
+        """Episode `i` of each array in `keys`, one contiguous read per array."""
+        if not 0 <= i < self.n_episodes:
+            raise StoreError(f"{self.path}: no episode {i}; it has {self.n_episodes}")
+        sl = self.episode_slice(i)
+        return {k: self.read_rows(k, sl) for k in keys}
+
+    def iter_episodes(
+        self, keys: Sequence[str], episodes: Sequence[int] | None = None
+    ) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
+        """(index, arrays) per episode, in order: memory follows one episode, not the store."""
+        for i in range(self.n_episodes) if episodes is None else episodes:
+            yield i, self.episode(i, keys)
+
+    def frames(self, camera: str, indices: Sequence[int]) -> np.ndarray:
+        """Frames of a camera array by global index, (n, H, W, 3) uint8."""
+        cams = self.cameras()
+        if camera not in cams:
+            raise StoreError(
+                f"{self.path}: no camera array {camera!r}; it has {', '.join(cams) or 'none'}"
+            )
+        arr = self.array(camera)
+        bad = [i for i in indices if not 0 <= i < arr.shape[0]]
+        if bad:
+            raise StoreError(f"{self.path}: frame {bad[0]} is out of range ({arr.shape[0]} frames)")
+        if not len(indices):
+            return np.zeros((0, *arr.shape[1:]), np.uint8)
+        return _guarded(
+            self,
+            f"frames of {camera}",
+            lambda: np.stack([np.asarray(arr[int(i)]) for i in indices]),
+        )
+
+    def stats(self, array: str) -> dict[str, np.ndarray]:
+        """The per-episode statistics of `array` (`pipeline.store.stats`), as stored."""
+        keys = {k: schema.stats_key(array, k) for k in schema.STATS}
+        missing = [v for v in keys.values() if not self._has(v)]
+        if missing:
+            raise StoreError(f"{self.path}: has no statistics for {array} ({missing[0]})")
+        return {k: self.read(v) for k, v in keys.items()}
+
+    def input_path(self, role: str) -> Path | None:
+        """Where the input store `role` (schema.ATTR_INPUTS) is now, or None when it is not here.
+
+        Stages record relative paths, relative to the project they ran in: that is the nearest
+        ancestor of this store that holds the path (data/datasets/x.zarr -> data/imported/y.zarr),
+        tried before the current folder, so a clone elsewhere or another folder's project with
+        the same layout never lends its store."""
+        record = (self.attrs.get(schema.ATTR_INPUTS) or {}).get(role) or {}
+        if not isinstance(record, dict) or not isinstance(record.get("path"), str):
+            return None
+        path = Path(record["path"])
+        tries = [path] if path.is_absolute() else [a / path for a in self.path.resolve().parents]
+        tries += [] if path.is_absolute() else [path]
+        return next((p for p in tries if (p / "zarr.json").is_file()), None)
+
+    def record(self) -> dict[str, Any]:
+        """What a derived store records of this one as its input (schema.ATTR_INPUTS)."""
+        source = self.attrs.get(schema.ATTR_SOURCE) or {}
+        return {
+            "path": str(self.path),
+            "kind": self.kind,
+            "producer": self.attrs.get(schema.ATTR_PRODUCER),
+            "params": self.attrs.get(schema.ATTR_PARAMS),
+            "source_sha256": source.get("sha256") if isinstance(source, dict) else None,
+            **(
+                {"models": self.attrs[schema.ATTR_MODELS]}
+                if schema.ATTR_MODELS in self.attrs
+                else {}
+            ),
+        }
+
+    def iter_arrays(self) -> Iterator[tuple[str, zarr.Array]]:
+        members = _guarded(
+            self, "the metadata of its arrays", lambda: sorted(self.group.members(max_depth=None))
+        )
+        for name, node in members:
+            if isinstance(node, zarr.Array):
+                yield name, node
+
+    def verify(self) -> int:
+        """Read every chunk of every array (`s2 inspect --verify`); return the bytes read."""
+        total = 0
+        for name, arr in self.iter_arrays():
+            step = arr.shards[0] if arr.shards else arr.chunks[0] if arr.ndim else 1
+            if arr.ndim == 0:
+                self.read(name)
+                continue
+            for start in range(0, arr.shape[0], max(1, step)):
+                rows = self.read_rows(name, slice(start, min(start + step, arr.shape[0])))
+                total += rows.nbytes
+        return total
+
+
+def _guarded(store: Store, what: str, read: Callable[[], T]) -> T:
+    """Run `read` and check that the store is still the one opened; errors as StoreError.
+    zarr's warnings about foreign files in the folder are not the reader's business."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ZarrUserWarning)
+            value = read()
+    except StoreError:
+        raise
+    except Exception as exc:  # zarr and the codecs raise many types for damaged data
+        store.check_current()
+        raise StoreError(
+            f"{store.path}: cannot read {what}: the store is damaged ({first_line(exc)}); "
+            "rebuild it"
+        ) from exc
+    store.check_current()
+    return value
+
+
+def _bad(store: Store, what: str) -> StoreError:
+    return StoreError(f"{store.path}: {what}; the store is damaged or was edited: rebuild it")
+
+
+def _check_episode_ends(store: Store, ends: np.ndarray) -> np.ndarray:
+    if ends.ndim != 1 or ends.dtype.kind not in "iu":
+        raise _bad(
+            store, f"{schema.EPISODE_ENDS} is {ends.dtype} {ends.shape}; expected int64 (E,)"
+        )
+    if len(ends) and (ends[0] <= 0 or np.any(np.diff(ends) <= 0)):
+        first = 0 if ends[0] <= 0 else int(np.argmax(np.diff(ends) <= 0)) + 1
+        raise _bad(
+            store,
+            f"{schema.EPISODE_ENDS} is not strictly increasing from above 0 "
+            f"(episode {first} ends at {int(ends[first])})",
+        )
+    return ends.astype(np.int64)
+
+
+def _validate(store: Store) -> None:
+    """Everything the metadata can tell, checked before any frame is read."""
+    cams = store.attrs.get(schema.ATTR_CAMERAS)
+    if cams is not None and not (isinstance(cams, list) and all(isinstance(c, str) for c in cams)):
+        raise _bad(
+            store, f"attribute {schema.ATTR_CAMERAS!r} is {str(cams)[:60]}, not a list of names"
+        )
+    frames, episodes = store.n_frames, store.n_episodes
+    for key in store.data_keys():
+        arr = store.array(key)
+        if arr.ndim == 0 or arr.shape[0] != frames:
+            rows = arr.shape[0] if arr.ndim else "no"
+            raise _bad(
+                store,
+                f"data/{key} has {rows} rows but {schema.EPISODE_ENDS} ends at frame {frames}",
+            )
+    for name in (schema.EPISODE_NAME, schema.EPISODE_INSTRUCTION):
+        if store._has(name):
+            arr = store.array(name)
+            if arr.shape != (episodes,):
+                raise _bad(store, f"{name} has shape {arr.shape}; expected ({episodes},)")
+    for key, indices in store.filter_keys().items():
+        if bad := [i for i in indices if not 0 <= i < episodes]:
+            raise _bad(store, f"{schema.FILTER_PREFIX}{key} names episode {bad[0]} of {episodes}")

@@ -1,0 +1,104 @@
+"""train@ and evaluate@ in a real DVC repository: repro, metrics side by side, `dvc exp run -S`
+re-running exactly the stages a key belongs to.
+
+The feature stages' outputs are built by the library (tests/trainer_stores.py) and recorded
+with `dvc commit`, so only the trainer's stages run here."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from tests.conftest import REPO
+from tests.trainer.test_trainer import SMALL
+from tests.trainer_stores import CAMERA, VARIANTS, Stores
+
+pytestmark = pytest.mark.slow  # dvc repro of train@ and evaluate@
+
+UPSTREAM = [
+    *(f"import@{s}" for s, _, _ in VARIANTS.values()),
+    *(f"depth@{s}" for s, _, _ in VARIANTS.values()),
+    *(f"{stage}@{v}" for stage in ("segment", "assemble") for v in VARIANTS),
+]
+
+
+def _run(repo: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    env = dict(os.environ, OMP_NUM_THREADS="1")  # small models: one thread is steadier
+    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
+    res = subprocess.run(list(args), cwd=repo, env=env, capture_output=True, text=True)
+    if res.returncode != 0:
+        raise AssertionError(f"{args} failed:\n{res.stdout}\n{res.stderr}")
+    return res
+
+
+def dvc(repo: Path, *args: str) -> str:
+    return _run(repo, sys.executable, "-m", "dvc", *args).stdout
+
+
+@pytest.fixture(scope="module")
+def repo(tmp_path_factory: pytest.TempPathFactory, trainer_stores: Stores) -> Path:
+    stores = trainer_stores
+    repo = tmp_path_factory.mktemp("trainrepo")
+    shutil.copytree(stores.root / "data", repo / "data")
+    shutil.copytree(stores.root / "weights", repo / "weights")
+    shutil.copy(REPO / "dvc.yaml", repo / "dvc.yaml")
+    for name in ("stages", "pipeline", "trainer"):
+        shutil.copytree(REPO / name, repo / name, ignore=shutil.ignore_patterns("__pycache__"))
+    params = yaml.safe_load((REPO / "params.yaml").read_text())
+    params["sources"] = {
+        s: {"kind": "hdf5", "path": f"data/raw/{s}.hdf5", "cameras": [CAMERA]}
+        for s, _, _ in VARIANTS.values()
+    }
+    params["variants"] = {v: {"source": s, "prompt": p} for v, (s, p, _) in VARIANTS.items()}
+    params["segment"].update(box_threshold=0.0, max_detections=4, batch_size=4)
+    params["depth"]["batch_size"] = 4
+    for exp in params["experiments"].values():
+        exp.update({**SMALL, "steps": 3, "eval_windows": 8})
+    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    _run(repo, "git", "init", "-q")
+    dvc(repo, "init", "-q")
+    dvc(repo, "config", "core.analytics", "false")
+    dvc(repo, "commit", "-f", *UPSTREAM)  # the stores as those stages would have built them
+    return repo
+
+
+def test_repro_trains_and_evaluates_then_exp_run_reruns_only_its_stages(repo: Path) -> None:
+    out = dvc(repo, "repro")
+    ran = {line.split("'")[1] for line in out.splitlines() if line.startswith("Running stage")}
+    assert ran == {"train@s2_rice", "train@rgb_rice", "evaluate@s2_rice", "evaluate@rgb_rice"}
+    for exp in ("s2_rice", "rgb_rice"):
+        assert (repo / "models" / exp / "checkpoint.pt").is_file()
+        assert json.loads((repo / "metrics" / exp / "train.json").read_text())["steps"] == 3
+        metrics = json.loads((repo / "metrics" / exp / "eval.json").read_text())
+        assert metrics["held_out"]["windows"] == 8 and metrics["cereal"]["episodes"] == 2
+        assert (repo / "metrics" / exp / "eval_by_step" / "cereal.csv").is_file()
+    shown = dvc(repo, "metrics", "show")
+    header = shown.splitlines()[0].split()
+    assert "held_out.mse" in header and "cereal.mse" in header
+    for exp in ("s2_rice", "rgb_rice"):
+        assert f"metrics/{exp}/eval.json" in shown and f"metrics/{exp}/train.json" in shown
+    assert "up to date" in dvc(repo, "status") or "Data and pipelines are up to date" in dvc(
+        repo, "status"
+    )
+    _run(repo, "git", "add", "-A")
+    _run(repo, "git", "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "trained")
+    out = dvc(
+        repo,
+        "exp",
+        "run",
+        "-S",
+        "experiments.s2_rice.steps=5",
+        "-S",
+        "experiments.rgb_rice.eval_windows=4",
+    )
+    ran = {line.split("'")[1] for line in out.splitlines() if line.startswith("Running stage")}
+    assert ran == {"train@s2_rice", "evaluate@s2_rice", "evaluate@rgb_rice"}  # rgb not retrained
+    assert json.loads((repo / "metrics/s2_rice/train.json").read_text())["steps"] == 5
+    assert json.loads((repo / "metrics/rgb_rice/eval.json").read_text())["cereal"]["windows"] == 4
