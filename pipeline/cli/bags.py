@@ -51,7 +51,13 @@ example:
 
 
 def register(groups: Groups) -> None:
-    """Add the bag commands to the `s2` parser."""
+    _add_import_bags(groups)
+    _add_bags_info(groups)
+    _add_sample_bags(groups)
+
+
+def _add_import_bags(groups: Groups) -> None:
+    """`s2 import bags`: one option per key of a bags source (long, as that section is)."""
     p = groups["import"].add_parser(
         "bags",
         help="import ROS1 / ROS2 bags (one per episode) into an imported zarr store",
@@ -116,6 +122,8 @@ def register(groups: Groups) -> None:
     )
     p.set_defaults(func=_cmd_import)
 
+
+def _add_bags_info(groups: Groups) -> None:
     bags = groups["top"].add_parser(
         "bags",
         help="look into ROS1 / ROS2 bags: topics, types, rates, stamps",
@@ -135,6 +143,8 @@ def register(groups: Groups) -> None:
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
     p.set_defaults(func=_cmd_info)
 
+
+def _add_sample_bags(groups: Groups) -> None:
     p = groups["sample"].add_parser(
         "bags",
         help="write synthetic teleoperation bags (bowl-to-bowl scooping)",

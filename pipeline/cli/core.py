@@ -17,6 +17,12 @@ ATTR_WIDTH = 160  # inspect's text output cuts long attribute values to this man
 
 
 def register(groups: Groups) -> None:
+    _add_import_hdf5(groups)
+    _add_inspect(groups)
+    _add_sample_hdf5(groups)
+
+
+def _add_import_hdf5(groups: Groups) -> None:
     p = groups["import"].add_parser(
         "hdf5",
         help="import a robomimic / RoboCasa HDF5 file into an imported zarr store",
@@ -50,6 +56,8 @@ def register(groups: Groups) -> None:
     p.add_argument("--force", action="store_true", help=FORCE_HELP)
     p.set_defaults(func=_cmd_import_hdf5)
 
+
+def _add_inspect(groups: Groups) -> None:
     p = groups["top"].add_parser(
         "inspect",
         help="describe a store: kind, episodes, arrays, provenance",
@@ -65,6 +73,8 @@ def register(groups: Groups) -> None:
     )
     p.set_defaults(func=_cmd_inspect)
 
+
+def _add_sample_hdf5(groups: Groups) -> None:
     p = groups["sample"].add_parser(
         "hdf5",
         help="write a small synthetic RoboCasa-layout HDF5 file (bowl-to-bowl scooping)",

@@ -36,6 +36,11 @@ MODELS_HELP = (
 
 
 def register(groups: Groups) -> None:
+    _add_models(groups)
+    _add_features(groups)
+
+
+def _add_models(groups: Groups) -> None:
     top = groups["top"]
     p = top.add_parser(
         "models",
@@ -71,6 +76,9 @@ def register(groups: Groups) -> None:
     t.add_argument("--force", action="store_true", help="overwrite existing model folders")
     t.set_defaults(func=_cmd_tiny)
 
+
+def _add_features(groups: Groups) -> None:
+    top = groups["top"]
     f = top.add_parser(
         "features",
         help="draw RGB | mask with boxes | depth for a frame or a few frames of a store",

@@ -52,6 +52,14 @@ def _method(p: argparse.ArgumentParser, section: str) -> None:
 
 
 def register(groups: Groups) -> None:
+    _add_depth(groups)
+    _add_segment(groups)
+    _add_assemble(groups)
+    _add_variant(groups)
+    _add_preview(groups)
+
+
+def _add_depth(groups: Groups) -> None:
     top = groups["top"]
     p = top.add_parser(
         "depth",
@@ -66,6 +74,9 @@ def register(groups: Groups) -> None:
     _common(p)
     p.set_defaults(func=_cmd_depth)
 
+
+def _add_segment(groups: Groups) -> None:
+    top = groups["top"]
     p = top.add_parser(
         "segment",
         help="Grounded-SAM2 masks for every frame of an imported store (as segment@<variant>)",
@@ -86,6 +97,9 @@ def register(groups: Groups) -> None:
     _common(p)
     p.set_defaults(func=_cmd_segment)
 
+
+def _add_assemble(groups: Groups) -> None:
+    top = groups["top"]
     p = top.add_parser(
         "assemble",
         help="build a spatial-semantic dataset from imported, depth and mask stores",
@@ -100,6 +114,9 @@ def register(groups: Groups) -> None:
     _common(p, models=False)
     p.set_defaults(func=_cmd_assemble)
 
+
+def _add_variant(groups: Groups) -> None:
+    top = groups["top"]
     v = top.add_parser(
         "variant",
         help="add or list variants (a source seen through a prompt) in params.yaml",
@@ -132,6 +149,9 @@ def register(groups: Groups) -> None:
     ls.add_argument("--no-status", action="store_true", help="skip asking DVC (faster)")
     ls.set_defaults(func=_cmd_variant_list)
 
+
+def _add_preview(groups: Groups) -> None:
+    top = groups["top"]
     p = top.add_parser(
         "preview",
         help="RGB | mask | depth side by side, for a grid of frames (PNG) or an episode (MP4)",
