@@ -111,6 +111,9 @@ stages:
         - pipeline/stages/runner.py
         - trainer/stages.py
         - trainer/data.py
+        - trainer/episodes.py
+        - trainer/normalize.py
+        - trainer/windows.py
         - trainer/model.py
         - trainer/train.py
         - trainer/checkpoint.py

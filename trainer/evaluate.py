@@ -27,8 +27,10 @@ from pipeline import schema
 from pipeline.errors import StoreError
 from pipeline.store import Store
 from trainer.checkpoint import checkpoint_path, load_checkpoint
-from trainer.data import WindowSet, imported_of, load_eval_set
+from trainer.data import load_eval_set
+from trainer.episodes import imported_of
 from trainer.policy import S2Policy
+from trainer.windows import WindowSet
 
 BATCH = 64
 HELD_OUT = "held_out"

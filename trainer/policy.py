@@ -38,9 +38,11 @@ from pipeline.config import (
 from pipeline.features import SpatialSemanticEncoder, spatial_semantic, stored_depth, stored_mask
 from pipeline.features.models.loading import ROLES, Role, resolve_device
 from trainer.checkpoint import CheckpointError, checkpoint_path, load_checkpoint
-from trainer.data import Normalizer, model_images, resize_frames
+from trainer.episodes import resize_frames
 from trainer.model import ModelSpec, PolicyNet, sample_actions
+from trainer.normalize import Normalizer
 from trainer.train import make_ema
+from trainer.windows import model_images
 
 log = logging.getLogger(__name__)
 

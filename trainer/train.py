@@ -30,8 +30,9 @@ from pipeline.config import ExperimentConfig, check_experiment, to_dict
 from pipeline.errors import ConfigError
 from pipeline.features.models.loading import resolve_device
 from trainer.checkpoint import FILENAME, CheckpointError, load_checkpoint, save_checkpoint
-from trainer.data import Batch, ExperimentData, WindowSet
+from trainer.data import ExperimentData
 from trainer.model import ModelSpec, PolicyNet, diffusion_loss, make_scheduler
+from trainer.windows import Batch, WindowSet
 
 log = logging.getLogger(__name__)
 

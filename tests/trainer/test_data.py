@@ -14,14 +14,9 @@ from pipeline.errors import ConfigError
 from pipeline.store import Store
 from tests.conftest import REPO
 from tests.trainer_stores import CAMERA, Stores
-from trainer.data import (
-    load_episodes,
-    load_experiment,
-    make_windows,
-    open_source,
-    resize_frames,
-    split_episodes,
-)
+from trainer.data import load_experiment, split_episodes
+from trainer.episodes import load_episodes, open_source, resize_frames
+from trainer.windows import make_windows
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
