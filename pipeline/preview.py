@@ -85,7 +85,11 @@ class PreviewSource:
 
     def _imported(self, given: Path | None) -> Store | None:
         if given is not None:
-            return Store(given, "imported")
+            imported = Store(given, "imported")
+            self.store.check_input(
+                "imported", imported, "give the imported store it was built from"
+            )
+            return imported
         where = self.store.input_path("imported")
         # None: previews without RGB rather than fail; masks and depth still show.
         return Store(where, "imported") if where is not None else None

@@ -37,6 +37,7 @@ ATTR_MODELS = "models"  # derived stores: role -> {"id", "revision", "weights_sh
 ATTR_CAMERAS = "cameras"  # the camera keys (imported) or the cameras a derived store covers
 ATTR_SMOKE = "smoke_models"  # True when any model behind the store was a tiny random one
 ATTR_GENERATION = "generation"  # a token of what the store holds (StoreWriter._generation)
+ATTR_FILES = "files"  # relative path -> [bytes, crc32c]: every file the commit wrote
 ATTR_STORAGE = "storage"  # array -> {"codec", "lossy", "chunk_rows"}: how the writer stored it
 
 # Per-camera arrays of derived stores are named after the camera, as robomimic names depth

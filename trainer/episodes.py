@@ -67,14 +67,7 @@ def imported_of(dataset: Store) -> Store:
             "not here; fetch or rebuild it (dvc pull, or dvc repro)"
         )
     imported = Store(found, "imported")
-    sha = (imported.attrs.get(schema.ATTR_SOURCE) or {}).get("sha256")
-    if sha != record.get("source_sha256") or not np.array_equal(
-        imported.episode_ends, dataset.episode_ends
-    ):
-        raise StoreError(
-            f"{imported.path}: is no longer the store {dataset.path} was built from; "
-            "rebuild the dataset (dvc repro)"
-        )
+    dataset.check_input("imported", imported, "rebuild the dataset (dvc repro)")
     return imported
 
 

@@ -23,9 +23,8 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from pipeline import schema
-from pipeline.errors import StoreError
 from pipeline.store import Store
+from pipeline.store.reader import check_recorded
 from trainer.checkpoint import checkpoint_path, load_checkpoint
 from trainer.data import load_eval_set
 from trainer.episodes import imported_of
@@ -80,16 +79,6 @@ def evaluate_set(
     return metrics, [float(v) for v in err.mean(axis=(0, 2))]
 
 
-def _check_same(store: Store, record: dict[str, Any], what: str) -> None:
-    want = record.get("source_sha256")
-    got = (store.attrs.get(schema.ATTR_SOURCE) or {}).get("sha256")
-    if want != got:
-        raise StoreError(
-            f"{store.path}: holds another recording (sha256 {str(got)[:12]}) than the {what} "
-            f"was trained on ({str(want)[:12]}); retrain (dvc repro)"
-        )
-
-
 def evaluation_sets(
     state: dict[str, Any], datasets: dict[str, Path], policy: S2Policy
 ) -> dict[str, WindowSet]:
@@ -103,7 +92,12 @@ def evaluation_sets(
         target = imported_of(store) if rgb else store
         episodes: Sequence[int] | None = None
         if name == variant:
-            _check_same(target, data["store"], "policy")
+            check_recorded(
+                data["store"],
+                target,
+                f"policy {state['experiment']}: was trained on",
+                "retrain (dvc repro)",
+            )
             episodes = data["split"]["held_out"]
             if not episodes:
                 continue

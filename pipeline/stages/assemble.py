@@ -27,24 +27,6 @@ from pipeline.store import Store, StoreWriter, stats
 from pipeline.store.outputs import check_output
 
 
-def _check_same_episodes(imported: Store, others: list[Store]) -> None:
-    sha = (imported.attrs.get(schema.ATTR_SOURCE) or {}).get("sha256")
-    for other in others:
-        if not np.array_equal(other.episode_ends, imported.episode_ends):
-            raise StoreError(
-                f"{other.path}: its episodes differ from {imported.path}'s; it was built from "
-                "another import: rebuild it (dvc repro)"
-            )
-        built_from = ((other.attrs.get(schema.ATTR_INPUTS) or {}).get("imported") or {}).get(
-            "source_sha256"
-        )
-        if built_from != sha:
-            raise StoreError(
-                f"{other.path}: built from a recording with sha256 {built_from}, but "
-                f"{imported.path} holds {sha}: rebuild it (dvc repro)"
-            )
-
-
 def build_dataset(
     cfg: AssembleStage,
     imported: Path,
@@ -58,7 +40,8 @@ def build_dataset(
     """Write variant `cfg.variant`'s dataset from its imported, depth and mask stores."""
     check_output(out, inputs=[imported, depth, mask], force=force)
     src, dep, msk = Store(imported, "imported"), Store(depth, "depth"), Store(mask, "mask")
-    _check_same_episodes(src, [dep, msk])
+    for derived in (dep, msk):
+        derived.check_input("imported", src)
     if msk.attrs.get("prompt") != normalize_prompt(cfg.prompt):
         raise StoreError(
             f"{mask}: segmented with the prompt {msk.attrs.get('prompt')!r}, but variant "

@@ -11,6 +11,7 @@ store's `zarr.json` changed meanwhile (`pipeline.store.identity`), never old and
 
 from __future__ import annotations
 
+import logging
 import warnings
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
@@ -22,7 +23,10 @@ from zarr.errors import ZarrUserWarning
 
 from pipeline import schema
 from pipeline.errors import StoreError
+from pipeline.store import manifest
 from pipeline.store.identity import first_line, identity, replaced_message
+
+log = logging.getLogger(__name__)
 
 T = TypeVar("T")
 
@@ -56,6 +60,15 @@ class Store:
             raise StoreError(f"{self.path}: is a {found!r} store; expected a {kind!r} store")
         self.kind: str = str(found)
         self.generation = self.attrs.get(schema.ATTR_GENERATION)
+        self.files = manifest.parse(self.path, self.attrs.get(schema.ATTR_FILES))
+        if self.files is None:
+            log.warning(
+                "%s: written before stores recorded their files: a missing file cannot be told "
+                "from zeros; rebuild it to add the record",
+                self.path,
+            )
+        else:
+            manifest.check(self.path, self.files)
         missing = [
             n
             for n in (schema.EPISODE_ENDS, *schema.required_arrays(self.kind, self.attrs))
@@ -222,12 +235,26 @@ class Store:
             "producer": self.attrs.get(schema.ATTR_PRODUCER),
             "params": self.attrs.get(schema.ATTR_PARAMS),
             "source_sha256": source.get("sha256") if isinstance(source, dict) else None,
+            "content": self.content,
             **(
                 {"models": self.attrs[schema.ATTR_MODELS]}
                 if schema.ATTR_MODELS in self.attrs
                 else {}
             ),
         }
+
+    @property
+    def content(self) -> str | None:
+        """The id of this store's bytes (`manifest.content_id`); None for a store written before
+        stores recorded their files."""
+        return None if self.files is None else manifest.content_id(self.files)
+
+    def check_input(self, role: str, store: Store, fix: str = "rebuild it (dvc repro)") -> None:
+        """Refuse `store` as the input `role` this store was computed from unless it is that
+        very store (`check_recorded`)."""
+        record = (self.attrs.get(schema.ATTR_INPUTS) or {}).get(role) or {}
+        what = f"{self.path}: was computed from the {role} store"
+        check_recorded(record, store, what, fix, self.episode_ends)
 
     def iter_arrays(self) -> Iterator[tuple[str, zarr.Array]]:
         members = _guarded(
@@ -238,7 +265,10 @@ class Store:
                 yield name, node
 
     def verify(self) -> int:
-        """Read every chunk of every array (`s2 inspect --verify`); return the bytes read."""
+        """Check every file's checksum, then read every chunk of every array (`s2 inspect
+        --verify`); return the bytes read."""
+        if self.files is not None:
+            manifest.check(self.path, self.files, checksums=True)
         total = 0
         for name, arr in self.iter_arrays():
             step = arr.shards[0] if arr.shards else arr.chunks[0] if arr.ndim else 1
@@ -313,3 +343,31 @@ def _validate(store: Store) -> None:
     for key, indices in store.filter_keys().items():
         if bad := [i for i in indices if not 0 <= i < episodes]:
             raise _bad(store, f"{schema.FILTER_PREFIX}{key} names episode {bad[0]} of {episodes}")
+
+
+def check_recorded(
+    record: Any, store: Store, what: str, fix: str, episode_ends: np.ndarray | None = None
+) -> None:
+    """Refuse `store` unless it is the store `record` (a `Store.record()`) describes: the same
+    content id; for stores from before content ids, the same recording (and `episode_ends`).
+    The one identity rule of assemble, preview, the trainer and evaluation. `what` starts the
+    message ("x.zarr: was computed from the imported store")."""
+    record = record if isinstance(record, dict) else {}
+    want, got = record.get("content"), store.content
+    if want is not None and got is not None:
+        if want != got:
+            raise StoreError(
+                f"{what} {record.get('path')} (content {str(want)[:12]}), not from "
+                f"{store.path} (content {got[:12]}): {fix}"
+            )
+        return
+    sha = (store.attrs.get(schema.ATTR_SOURCE) or {}).get("sha256")
+    if record.get("source_sha256") != sha:
+        raise StoreError(
+            f"{what} of a recording with sha256 {str(record.get('source_sha256'))[:12]}, but "
+            f"{store.path} holds {str(sha)[:12]}: {fix}"
+        )
+    if episode_ends is not None and not np.array_equal(episode_ends, store.episode_ends):
+        raise StoreError(
+            f"{what} {record.get('path')}, whose episodes differ from {store.path}'s: {fix}"
+        )

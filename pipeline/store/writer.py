@@ -30,7 +30,7 @@ import zarr
 from pipeline import __version__, interrupts, schema
 from pipeline.config import StorageConfig
 from pipeline.errors import StoreError, os_error_message
-from pipeline.store import codecs
+from pipeline.store import codecs, manifest
 from pipeline.store.outputs import claim_output
 from pipeline.store.reader import Store
 
@@ -353,6 +353,7 @@ class StoreWriter:
             **attrs,
         }
         full[schema.ATTR_GENERATION] = self._generation(full)
+        full[schema.ATTR_FILES] = manifest.record(self.tmp)  # last: every other file is written
         json.dumps(full)  # attributes are JSON; fail here rather than half-way through zarr
         self.group.attrs.update(full)
 

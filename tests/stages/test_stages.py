@@ -187,13 +187,20 @@ def test_dataset_is_self_contained(imported: Path, built: dict[str, Path]) -> No
 
 
 def test_assemble_refuses_stores_of_another_recording(
-    built: dict[str, Path], tmp_path: Path, tiny: Path
+    imported: Path, built: dict[str, Path], tmp_path: Path, tiny: Path
 ) -> None:
     write_sample_hdf5(tmp_path / "other.hdf5", instance="cereal", demos=2, seed=9, frames=7)
     import_hdf5(tmp_path / "other.hdf5", tmp_path / "other.zarr", cameras=[CAM])
     cfg = AssembleStage("rice", "rice. bowl.", None)
-    with pytest.raises(StoreError, match="built from a recording with sha256"):
+    with pytest.raises(StoreError, match=r"was computed from the imported store .*, not from"):
         build_dataset(cfg, tmp_path / "other.zarr", built["depth"], built["mask"], tmp_path / "o")
+    # The same recording imported again, lossily: same sha256, same episodes, other frames.
+    raw = Path(Store(imported).attrs["source"]["path"])
+    import_hdf5(raw, tmp_path / "lossy.zarr", cameras=[CAM], storage={"images": "h264"})
+    lossy = Store(tmp_path / "lossy.zarr")
+    assert lossy.attrs["source"]["sha256"] == Store(imported).attrs["source"]["sha256"]
+    with pytest.raises(StoreError, match=r"\(content [0-9a-f]{12}\), not from .*lossy\.zarr"):
+        build_dataset(cfg, tmp_path / "lossy.zarr", built["depth"], built["mask"], tmp_path / "o")
     imported = Path(Store(built["depth"]).attrs["inputs"]["imported"]["path"])
     with pytest.raises(StoreError, match=r"segmented with the prompt 'rice\. bowl\.'"):
         build_dataset(
