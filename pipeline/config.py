@@ -81,7 +81,7 @@ ImageCodec = Literal["lz4", "zstd", "jpegxl", "h264"]
 
 @dataclass(frozen=True)
 class StorageConfig:
-    """How an import stores its camera frames (README, "Storage and codecs", has the figures).
+    """How an import stores its camera frames (docs/storage.md; figures in benchmarks/README.md).
 
     `images`: `jpegxl` lossless JPEG-XL (the default: about half the raw size on camera frames);
     `zstd` Blosc zstd with bit shuffling (lossless, opens with zarr alone); `lz4` Blosc lz4

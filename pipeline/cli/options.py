@@ -14,7 +14,7 @@ FORCE_HELP = "replace OUT if it is a store s2-pipeline wrote (anything else is r
 
 
 def add_storage_options(p: argparse.ArgumentParser) -> None:
-    """The `storage` section of a source as options (README: "Storage and codecs")."""
+    """The `storage` section of a source as options (docs/storage.md)."""
     p.add_argument(
         "--images",
         choices=typing.get_args(ImageCodec),

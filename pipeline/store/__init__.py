@@ -1,7 +1,8 @@
 """Schema-v1 zarr stores: reading (`reader`, with its checks and the store's `identity`),
 writing (`writer`: shards written once, whole, committed by one rename), how each array is
-coded (`codecs`), what it holds file by file (`manifest`: completeness and content id), the rules for outputs (`outputs`: --force, locks, partial folders) and the
-per-episode statistics (`stats`). Everything that opens or writes a store goes through here.
+coded (`codecs`), what a store holds file by file (`manifest`: completeness, content id), the
+rules for outputs (`outputs`: --force, locks, partial folders) and the per-episode statistics
+(`stats`). Everything that opens or writes a store goes through here.
 """
 
 from pipeline.store import manifest

@@ -25,11 +25,8 @@ def store(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
 
 
 def _files(path: Path) -> list[str]:
-    return sorted(
-        p.relative_to(path).as_posix()
-        for p in path.rglob("*")
-        if p.is_file() and p.name != "zarr.json" or p.parent != path and p.name == "zarr.json"
-    )
+    rels = (p.relative_to(path).as_posix() for p in path.rglob("*") if p.is_file())
+    return sorted(r for r in rels if r != "zarr.json")
 
 
 def test_the_commit_records_every_file_but_the_root(store: Path) -> None:
