@@ -2,7 +2,9 @@
 # it reads, so DVC re-runs exactly the stages a params change affects: a new prompt re-runs
 # segment@ and assemble@ of its variant, a depth setting every depth@ and assemble@, and `ray.*`
 # (where the models run, not what they compute) nothing. Model folders (`models.dir`) are deps,
-# so replacing the weights re-runs the stages that use them.
+# so replacing the weights re-runs the stages that use them. The code deps (every .py file a
+# stage's script imports) are written by `scripts/stage_deps.py --write`, not by hand;
+# tests/test_stage_deps.py fails when they drift from the code.
 stages:
   import:
     foreach: ${sources}
@@ -10,12 +12,42 @@ stages:
       cmd: python stages/import_source.py ${key} --out data/imported/${key}.zarr
       deps:
         - ${item.path}
-        - stages/import_source.py
-        - pipeline/run_stage.py
-        - pipeline/sources
-        - pipeline/store.py
-        - pipeline/schema.py
+        - pipeline/__init__.py
         - pipeline/config.py
+        - pipeline/derived/__init__.py
+        - pipeline/derived/assemble.py
+        - pipeline/derived/common.py
+        - pipeline/derived/depth.py
+        - pipeline/derived/ground_truth.py
+        - pipeline/derived/segment.py
+        - pipeline/derived/tasks.py
+        - pipeline/distributed.py
+        - pipeline/errors.py
+        - pipeline/features.py
+        - pipeline/ground_truth.py
+        - pipeline/interrupts.py
+        - pipeline/models/__init__.py
+        - pipeline/models/depth.py
+        - pipeline/models/grounded_sam2.py
+        - pipeline/models/loading.py
+        - pipeline/outputs.py
+        - pipeline/params_yaml.py
+        - pipeline/run_stage.py
+        - pipeline/schema.py
+        - pipeline/sources/__init__.py
+        - pipeline/sources/bag_files.py
+        - pipeline/sources/digest.py
+        - pipeline/sources/hdf5.py
+        - pipeline/sources/hdf5_access.py
+        - pipeline/sources/nonfinite.py
+        - pipeline/sources/resample.py
+        - pipeline/sources/rosbag.py
+        - pipeline/stats.py
+        - pipeline/storage.py
+        - pipeline/store.py
+        - pipeline/store_checks.py
+        - s2-zarr-codecs/s2_zarr_codecs/__init__.py
+        - stages/import_source.py
       params:
         - sources.${key}
       outs:
@@ -30,15 +62,42 @@ stages:
       deps:
         - data/imported/${key}.zarr
         - ${models.dir}/depth
-        - stages/depth.py
-        - pipeline/run_stage.py
-        - pipeline/derived
-        - pipeline/distributed.py
-        - pipeline/features.py
-        - pipeline/models
-        - pipeline/store.py
-        - pipeline/schema.py
+        - pipeline/__init__.py
         - pipeline/config.py
+        - pipeline/derived/__init__.py
+        - pipeline/derived/assemble.py
+        - pipeline/derived/common.py
+        - pipeline/derived/depth.py
+        - pipeline/derived/ground_truth.py
+        - pipeline/derived/segment.py
+        - pipeline/derived/tasks.py
+        - pipeline/distributed.py
+        - pipeline/errors.py
+        - pipeline/features.py
+        - pipeline/ground_truth.py
+        - pipeline/interrupts.py
+        - pipeline/models/__init__.py
+        - pipeline/models/depth.py
+        - pipeline/models/grounded_sam2.py
+        - pipeline/models/loading.py
+        - pipeline/outputs.py
+        - pipeline/params_yaml.py
+        - pipeline/run_stage.py
+        - pipeline/schema.py
+        - pipeline/sources/__init__.py
+        - pipeline/sources/bag_files.py
+        - pipeline/sources/digest.py
+        - pipeline/sources/hdf5.py
+        - pipeline/sources/hdf5_access.py
+        - pipeline/sources/nonfinite.py
+        - pipeline/sources/resample.py
+        - pipeline/sources/rosbag.py
+        - pipeline/stats.py
+        - pipeline/storage.py
+        - pipeline/store.py
+        - pipeline/store_checks.py
+        - s2-zarr-codecs/s2_zarr_codecs/__init__.py
+        - stages/depth.py
       params:
         - depth
         - models.depth
@@ -56,15 +115,42 @@ stages:
         - data/imported/${item.source}.zarr
         - ${models.dir}/detector
         - ${models.dir}/segmenter
-        - stages/segment.py
-        - pipeline/run_stage.py
-        - pipeline/derived
-        - pipeline/distributed.py
-        - pipeline/features.py
-        - pipeline/models
-        - pipeline/store.py
-        - pipeline/schema.py
+        - pipeline/__init__.py
         - pipeline/config.py
+        - pipeline/derived/__init__.py
+        - pipeline/derived/assemble.py
+        - pipeline/derived/common.py
+        - pipeline/derived/depth.py
+        - pipeline/derived/ground_truth.py
+        - pipeline/derived/segment.py
+        - pipeline/derived/tasks.py
+        - pipeline/distributed.py
+        - pipeline/errors.py
+        - pipeline/features.py
+        - pipeline/ground_truth.py
+        - pipeline/interrupts.py
+        - pipeline/models/__init__.py
+        - pipeline/models/depth.py
+        - pipeline/models/grounded_sam2.py
+        - pipeline/models/loading.py
+        - pipeline/outputs.py
+        - pipeline/params_yaml.py
+        - pipeline/run_stage.py
+        - pipeline/schema.py
+        - pipeline/sources/__init__.py
+        - pipeline/sources/bag_files.py
+        - pipeline/sources/digest.py
+        - pipeline/sources/hdf5.py
+        - pipeline/sources/hdf5_access.py
+        - pipeline/sources/nonfinite.py
+        - pipeline/sources/resample.py
+        - pipeline/sources/rosbag.py
+        - pipeline/stats.py
+        - pipeline/storage.py
+        - pipeline/store.py
+        - pipeline/store_checks.py
+        - s2-zarr-codecs/s2_zarr_codecs/__init__.py
+        - stages/segment.py
       params:
         - variants.${key}
         - segment
@@ -85,13 +171,42 @@ stages:
         - data/imported/${item.source}.zarr
         - data/features/${item.source}/depth.zarr
         - data/features/${key}/mask.zarr
-        - stages/assemble.py
-        - pipeline/run_stage.py
-        - pipeline/derived/assemble.py
-        - pipeline/stats.py
-        - pipeline/store.py
-        - pipeline/schema.py
+        - pipeline/__init__.py
         - pipeline/config.py
+        - pipeline/derived/__init__.py
+        - pipeline/derived/assemble.py
+        - pipeline/derived/common.py
+        - pipeline/derived/depth.py
+        - pipeline/derived/ground_truth.py
+        - pipeline/derived/segment.py
+        - pipeline/derived/tasks.py
+        - pipeline/distributed.py
+        - pipeline/errors.py
+        - pipeline/features.py
+        - pipeline/ground_truth.py
+        - pipeline/interrupts.py
+        - pipeline/models/__init__.py
+        - pipeline/models/depth.py
+        - pipeline/models/grounded_sam2.py
+        - pipeline/models/loading.py
+        - pipeline/outputs.py
+        - pipeline/params_yaml.py
+        - pipeline/run_stage.py
+        - pipeline/schema.py
+        - pipeline/sources/__init__.py
+        - pipeline/sources/bag_files.py
+        - pipeline/sources/digest.py
+        - pipeline/sources/hdf5.py
+        - pipeline/sources/hdf5_access.py
+        - pipeline/sources/nonfinite.py
+        - pipeline/sources/resample.py
+        - pipeline/sources/rosbag.py
+        - pipeline/stats.py
+        - pipeline/storage.py
+        - pipeline/store.py
+        - pipeline/store_checks.py
+        - s2-zarr-codecs/s2_zarr_codecs/__init__.py
+        - stages/assemble.py
       params:
         - variants.${key}
       outs:
@@ -110,17 +225,50 @@ stages:
         --out models/${key}
       deps:
         - data/datasets/${item.variant}.zarr
-        - stages/train.py
-        - pipeline/run_stage.py
-        - trainer/stages.py
-        - trainer/data.py
-        - trainer/model.py
-        - trainer/train.py
-        - trainer/checkpoint.py
-        - pipeline/stats.py
-        - pipeline/store.py
-        - pipeline/schema.py
+        - pipeline/__init__.py
         - pipeline/config.py
+        - pipeline/derived/__init__.py
+        - pipeline/derived/assemble.py
+        - pipeline/derived/common.py
+        - pipeline/derived/depth.py
+        - pipeline/derived/ground_truth.py
+        - pipeline/derived/segment.py
+        - pipeline/derived/tasks.py
+        - pipeline/distributed.py
+        - pipeline/errors.py
+        - pipeline/features.py
+        - pipeline/ground_truth.py
+        - pipeline/interrupts.py
+        - pipeline/models/__init__.py
+        - pipeline/models/depth.py
+        - pipeline/models/grounded_sam2.py
+        - pipeline/models/loading.py
+        - pipeline/outputs.py
+        - pipeline/params_yaml.py
+        - pipeline/run_stage.py
+        - pipeline/schema.py
+        - pipeline/sources/__init__.py
+        - pipeline/sources/bag_files.py
+        - pipeline/sources/digest.py
+        - pipeline/sources/hdf5.py
+        - pipeline/sources/hdf5_access.py
+        - pipeline/sources/nonfinite.py
+        - pipeline/sources/resample.py
+        - pipeline/sources/rosbag.py
+        - pipeline/stats.py
+        - pipeline/storage.py
+        - pipeline/store.py
+        - pipeline/store_checks.py
+        - s2-zarr-codecs/s2_zarr_codecs/__init__.py
+        - stages/train.py
+        - trainer/__init__.py
+        - trainer/checkpoint.py
+        - trainer/data.py
+        - trainer/evaluate.py
+        - trainer/model.py
+        - trainer/policy.py
+        - trainer/stages.py
+        - trainer/train.py
       params:
         - experiments.${key}.variant
         - experiments.${key}.obs
@@ -166,13 +314,50 @@ stages:
       deps:
         - models/${key}
         - data/datasets
-        - stages/evaluate.py
-        - pipeline/run_stage.py
-        - trainer
-        - pipeline/features.py
-        - pipeline/store.py
-        - pipeline/schema.py
+        - pipeline/__init__.py
         - pipeline/config.py
+        - pipeline/derived/__init__.py
+        - pipeline/derived/assemble.py
+        - pipeline/derived/common.py
+        - pipeline/derived/depth.py
+        - pipeline/derived/ground_truth.py
+        - pipeline/derived/segment.py
+        - pipeline/derived/tasks.py
+        - pipeline/distributed.py
+        - pipeline/errors.py
+        - pipeline/features.py
+        - pipeline/ground_truth.py
+        - pipeline/interrupts.py
+        - pipeline/models/__init__.py
+        - pipeline/models/depth.py
+        - pipeline/models/grounded_sam2.py
+        - pipeline/models/loading.py
+        - pipeline/outputs.py
+        - pipeline/params_yaml.py
+        - pipeline/run_stage.py
+        - pipeline/schema.py
+        - pipeline/sources/__init__.py
+        - pipeline/sources/bag_files.py
+        - pipeline/sources/digest.py
+        - pipeline/sources/hdf5.py
+        - pipeline/sources/hdf5_access.py
+        - pipeline/sources/nonfinite.py
+        - pipeline/sources/resample.py
+        - pipeline/sources/rosbag.py
+        - pipeline/stats.py
+        - pipeline/storage.py
+        - pipeline/store.py
+        - pipeline/store_checks.py
+        - s2-zarr-codecs/s2_zarr_codecs/__init__.py
+        - stages/evaluate.py
+        - trainer/__init__.py
+        - trainer/checkpoint.py
+        - trainer/data.py
+        - trainer/evaluate.py
+        - trainer/model.py
+        - trainer/policy.py
+        - trainer/stages.py
+        - trainer/train.py
       params:
         - experiments.${key}.eval_on
         - experiments.${key}.inference_steps

@@ -34,7 +34,7 @@ def dvc_repo(tmp_path_factory: pytest.TempPathFactory) -> Path:
     repo = tmp_path_factory.mktemp("dvcrepo")
     for name in ("dvc.yaml", "params.yaml"):
         shutil.copy(REPO / name, repo / name)
-    for name in ("stages", "pipeline"):
+    for name in ("stages", "pipeline", "s2-zarr-codecs"):
         shutil.copytree(REPO / name, repo / name, ignore=shutil.ignore_patterns("__pycache__"))
     params = yaml.safe_load((repo / "params.yaml").read_text())
     for name, src in params["sources"].items():

@@ -107,7 +107,7 @@ def ray_env(ray_head: RayCluster) -> dict[str, str]:
 def repo(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("pipeline")
     shutil.copy(REPO / "dvc.yaml", root / "dvc.yaml")
-    for name in ("stages", "pipeline"):
+    for name in ("stages", "pipeline", "s2-zarr-codecs"):
         shutil.copytree(REPO / name, root / name, ignore=shutil.ignore_patterns("__pycache__"))
     (root / "params.yaml").write_text(PARAMS)
     write_sample_hdf5(root / "data/raw/rice.hdf5", instance="rice", demos=2, seed=1, frames=8)

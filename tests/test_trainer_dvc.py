@@ -47,7 +47,7 @@ def repo(tmp_path_factory: pytest.TempPathFactory, trainer_stores: Stores) -> Pa
     shutil.copytree(stores.root / "data", repo / "data")
     shutil.copytree(stores.root / "weights", repo / "weights")
     shutil.copy(REPO / "dvc.yaml", repo / "dvc.yaml")
-    for name in ("stages", "pipeline", "trainer"):
+    for name in ("stages", "pipeline", "trainer", "s2-zarr-codecs"):
         shutil.copytree(REPO / name, repo / name, ignore=shutil.ignore_patterns("__pycache__"))
     params = yaml.safe_load((REPO / "params.yaml").read_text())
     params["sources"] = {

@@ -1,0 +1,57 @@
+"""A real git + DVC repository in a temporary folder, holding the project's stage graph.
+
+The one helper for tests that run `dvc`: it copies dvc.yaml and every folder of code a stage
+lists as a dep (a stage whose dep is missing does not run), writes the test's params.yaml and
+runs `git init` + `dvc init`. `dvc(repo, ...)` runs DVC from the test's interpreter, with its
+folder first on PATH so the stages' `python` is the same one.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from collections.abc import Mapping
+from pathlib import Path
+
+from tests.conftest import REPO
+
+# The folders dvc.yaml's code deps live in (scripts/stage_deps.py writes them).
+CODE = ("stages", "pipeline", "trainer", "s2-zarr-codecs")
+
+
+def run(
+    repo: Path, *args: str, env: Mapping[str, str] | None = None, check: bool = True
+) -> subprocess.CompletedProcess[str]:
+    """Run a command in `repo`; `check` fails the test with its output on a non-zero exit."""
+    full = dict(os.environ)
+    full["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{full.get('PATH', '')}"
+    full.update(env or {})
+    res = subprocess.run(
+        list(args), cwd=repo, env=full, capture_output=True, text=True, timeout=600
+    )
+    if check and res.returncode != 0:
+        raise AssertionError(f"{' '.join(args)} failed:\n{res.stdout}\n{res.stderr}")
+    return res
+
+
+def dvc(
+    repo: Path, *args: str, env: Mapping[str, str] | None = None, check: bool = True
+) -> subprocess.CompletedProcess[str]:
+    return run(repo, sys.executable, "-m", "dvc", *args, env=env, check=check)
+
+
+def make_dvc_repo(root: Path, params: str) -> Path:
+    """`root` as a fresh git + DVC repository with the project's dvc.yaml, code and `params`."""
+    root.mkdir(parents=True, exist_ok=True)
+    shutil.copy(REPO / "dvc.yaml", root / "dvc.yaml")
+    for name in CODE:
+        shutil.copytree(REPO / name, root / name, ignore=shutil.ignore_patterns("__pycache__"))
+    (root / "params.yaml").write_text(params)
+    run(root, "git", "init", "-q")
+    run(root, "git", "config", "user.email", "t@example.com")
+    run(root, "git", "config", "user.name", "t")
+    dvc(root, "init", "-q")
+    dvc(root, "config", "core.analytics", "false")
+    return root
