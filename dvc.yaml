@@ -2,7 +2,9 @@
 # it reads, so DVC re-runs exactly the stages a params change affects: a new prompt re-runs
 # segment@ and assemble@ of its variant, a depth setting every depth@ and assemble@, and `ray.*`
 # (where the models run, not what they compute) nothing. Model folders (`models.dir`) are deps,
-# so replacing the weights re-runs the stages that use them.
+# so replacing the weights re-runs the stages that use them. The code deps (every .py file a
+# stage's script imports) are written by `scripts/stage_deps.py --write`, not by hand;
+# tests/test_stage_deps.py fails when they drift from the code.
 stages:
   import:
     foreach: ${sources}
@@ -10,12 +12,33 @@ stages:
       cmd: python stages/import_source.py ${key} --out data/imported/${key}.zarr
       deps:
         - ${item.path}
-        - stages/import_source.py
-        - pipeline/stages/runner.py
-        - pipeline/sources
-        - pipeline/store
-        - pipeline/schema.py
+        - pipeline/__init__.py
         - pipeline/config.py
+        - pipeline/errors.py
+        - pipeline/interrupts.py
+        - pipeline/params_yaml.py
+        - pipeline/schema.py
+        - pipeline/sources/__init__.py
+        - pipeline/sources/bag_files.py
+        - pipeline/sources/digest.py
+        - pipeline/sources/hdf5.py
+        - pipeline/sources/hdf5_access.py
+        - pipeline/sources/nonfinite.py
+        - pipeline/sources/resample.py
+        - pipeline/sources/rosbag.py
+        - pipeline/stages/__init__.py
+        - pipeline/stages/importing.py
+        - pipeline/stages/report.py
+        - pipeline/stages/runner.py
+        - pipeline/store/__init__.py
+        - pipeline/store/codecs.py
+        - pipeline/store/identity.py
+        - pipeline/store/manifest.py
+        - pipeline/store/outputs.py
+        - pipeline/store/reader.py
+        - pipeline/store/writer.py
+        - s2-zarr-codecs/s2_zarr_codecs/__init__.py
+        - stages/import_source.py
       params:
         - sources.${key}
       outs:
@@ -30,14 +53,39 @@ stages:
       deps:
         - data/imported/${key}.zarr
         - ${models.dir}/depth
-        - stages/depth.py
-        - pipeline/stages/runner.py
-        - pipeline/stages
-        - pipeline/execution
-        - pipeline/features
-        - pipeline/store
-        - pipeline/schema.py
+        - pipeline/__init__.py
         - pipeline/config.py
+        - pipeline/errors.py
+        - pipeline/execution/__init__.py
+        - pipeline/execution/executors.py
+        - pipeline/execution/ray_executor.py
+        - pipeline/execution/work.py
+        - pipeline/features/__init__.py
+        - pipeline/features/encoder.py
+        - pipeline/features/ground_truth.py
+        - pipeline/features/models/__init__.py
+        - pipeline/features/models/depth.py
+        - pipeline/features/models/grounded_sam2.py
+        - pipeline/features/models/loading.py
+        - pipeline/interrupts.py
+        - pipeline/params_yaml.py
+        - pipeline/schema.py
+        - pipeline/stages/__init__.py
+        - pipeline/stages/common.py
+        - pipeline/stages/depth.py
+        - pipeline/stages/ground_truth.py
+        - pipeline/stages/report.py
+        - pipeline/stages/runner.py
+        - pipeline/stages/tasks.py
+        - pipeline/store/__init__.py
+        - pipeline/store/codecs.py
+        - pipeline/store/identity.py
+        - pipeline/store/manifest.py
+        - pipeline/store/outputs.py
+        - pipeline/store/reader.py
+        - pipeline/store/writer.py
+        - s2-zarr-codecs/s2_zarr_codecs/__init__.py
+        - stages/depth.py
       params:
         - depth
         - models.depth
@@ -55,14 +103,39 @@ stages:
         - data/imported/${item.source}.zarr
         - ${models.dir}/detector
         - ${models.dir}/segmenter
-        - stages/segment.py
-        - pipeline/stages/runner.py
-        - pipeline/stages
-        - pipeline/execution
-        - pipeline/features
-        - pipeline/store
-        - pipeline/schema.py
+        - pipeline/__init__.py
         - pipeline/config.py
+        - pipeline/errors.py
+        - pipeline/execution/__init__.py
+        - pipeline/execution/executors.py
+        - pipeline/execution/ray_executor.py
+        - pipeline/execution/work.py
+        - pipeline/features/__init__.py
+        - pipeline/features/encoder.py
+        - pipeline/features/ground_truth.py
+        - pipeline/features/models/__init__.py
+        - pipeline/features/models/depth.py
+        - pipeline/features/models/grounded_sam2.py
+        - pipeline/features/models/loading.py
+        - pipeline/interrupts.py
+        - pipeline/params_yaml.py
+        - pipeline/schema.py
+        - pipeline/stages/__init__.py
+        - pipeline/stages/common.py
+        - pipeline/stages/ground_truth.py
+        - pipeline/stages/report.py
+        - pipeline/stages/runner.py
+        - pipeline/stages/segment.py
+        - pipeline/stages/tasks.py
+        - pipeline/store/__init__.py
+        - pipeline/store/codecs.py
+        - pipeline/store/identity.py
+        - pipeline/store/manifest.py
+        - pipeline/store/outputs.py
+        - pipeline/store/reader.py
+        - pipeline/store/writer.py
+        - s2-zarr-codecs/s2_zarr_codecs/__init__.py
+        - stages/segment.py
       params:
         - variants.${key}
         - segment
@@ -83,12 +156,32 @@ stages:
         - data/imported/${item.source}.zarr
         - data/features/${item.source}/depth.zarr
         - data/features/${key}/mask.zarr
-        - stages/assemble.py
-        - pipeline/stages/runner.py
-        - pipeline/stages/assemble.py
-        - pipeline/store
-        - pipeline/schema.py
+        - pipeline/__init__.py
         - pipeline/config.py
+        - pipeline/errors.py
+        - pipeline/features/__init__.py
+        - pipeline/features/encoder.py
+        - pipeline/features/models/__init__.py
+        - pipeline/features/models/depth.py
+        - pipeline/features/models/grounded_sam2.py
+        - pipeline/features/models/loading.py
+        - pipeline/interrupts.py
+        - pipeline/params_yaml.py
+        - pipeline/schema.py
+        - pipeline/stages/__init__.py
+        - pipeline/stages/assemble.py
+        - pipeline/stages/report.py
+        - pipeline/stages/runner.py
+        - pipeline/store/__init__.py
+        - pipeline/store/codecs.py
+        - pipeline/store/identity.py
+        - pipeline/store/manifest.py
+        - pipeline/store/outputs.py
+        - pipeline/store/reader.py
+        - pipeline/store/stats.py
+        - pipeline/store/writer.py
+        - s2-zarr-codecs/s2_zarr_codecs/__init__.py
+        - stages/assemble.py
       params:
         - variants.${key}
       outs:
@@ -107,19 +200,42 @@ stages:
         --out models/${key}
       deps:
         - data/datasets/${item.variant}.zarr
-        - stages/train.py
+        - pipeline/__init__.py
+        - pipeline/config.py
+        - pipeline/errors.py
+        - pipeline/features/__init__.py
+        - pipeline/features/encoder.py
+        - pipeline/features/models/__init__.py
+        - pipeline/features/models/depth.py
+        - pipeline/features/models/grounded_sam2.py
+        - pipeline/features/models/loading.py
+        - pipeline/interrupts.py
+        - pipeline/params_yaml.py
+        - pipeline/schema.py
+        - pipeline/stages/__init__.py
+        - pipeline/stages/report.py
         - pipeline/stages/runner.py
-        - trainer/stages.py
+        - pipeline/store/__init__.py
+        - pipeline/store/codecs.py
+        - pipeline/store/identity.py
+        - pipeline/store/manifest.py
+        - pipeline/store/outputs.py
+        - pipeline/store/reader.py
+        - pipeline/store/stats.py
+        - pipeline/store/writer.py
+        - s2-zarr-codecs/s2_zarr_codecs/__init__.py
+        - stages/train.py
+        - trainer/__init__.py
+        - trainer/checkpoint.py
         - trainer/data.py
         - trainer/episodes.py
-        - trainer/normalize.py
-        - trainer/windows.py
+        - trainer/evaluate.py
         - trainer/model.py
+        - trainer/normalize.py
+        - trainer/policy.py
+        - trainer/stages.py
         - trainer/train.py
-        - trainer/checkpoint.py
-        - pipeline/store
-        - pipeline/schema.py
-        - pipeline/config.py
+        - trainer/windows.py
       params:
         - experiments.${key}.variant
         - experiments.${key}.obs
@@ -165,13 +281,42 @@ stages:
       deps:
         - models/${key}
         - data/datasets
-        - stages/evaluate.py
-        - pipeline/stages/runner.py
-        - trainer
-        - pipeline/features
-        - pipeline/store
-        - pipeline/schema.py
+        - pipeline/__init__.py
         - pipeline/config.py
+        - pipeline/errors.py
+        - pipeline/features/__init__.py
+        - pipeline/features/encoder.py
+        - pipeline/features/models/__init__.py
+        - pipeline/features/models/depth.py
+        - pipeline/features/models/grounded_sam2.py
+        - pipeline/features/models/loading.py
+        - pipeline/interrupts.py
+        - pipeline/params_yaml.py
+        - pipeline/schema.py
+        - pipeline/stages/__init__.py
+        - pipeline/stages/report.py
+        - pipeline/stages/runner.py
+        - pipeline/store/__init__.py
+        - pipeline/store/codecs.py
+        - pipeline/store/identity.py
+        - pipeline/store/manifest.py
+        - pipeline/store/outputs.py
+        - pipeline/store/reader.py
+        - pipeline/store/stats.py
+        - pipeline/store/writer.py
+        - s2-zarr-codecs/s2_zarr_codecs/__init__.py
+        - stages/evaluate.py
+        - trainer/__init__.py
+        - trainer/checkpoint.py
+        - trainer/data.py
+        - trainer/episodes.py
+        - trainer/evaluate.py
+        - trainer/model.py
+        - trainer/normalize.py
+        - trainer/policy.py
+        - trainer/stages.py
+        - trainer/train.py
+        - trainer/windows.py
       params:
         - experiments.${key}.eval_on
         - experiments.${key}.inference_steps

@@ -5,6 +5,7 @@
 #   dvc repro transfer@models           # needs the real weights in ../../weights
 #   dvc metrics show
 # The work folder (data, policies) stays outside DVC's cache; the metrics are the output.
+# The code deps are written by `scripts/stage_deps.py --write` (tests/test_stage_deps.py).
 stages:
   transfer:
     foreach: [ground_truth, models]
@@ -13,9 +14,67 @@ stages:
         python ../transfer.py --features ${item} --models-dir ../../weights
         --workdir ../../data/benchmarks/transfer-${item} --out metrics/transfer-${item}.json
       deps:
+        - ../../pipeline/__init__.py
+        - ../../pipeline/config.py
+        - ../../pipeline/errors.py
+        - ../../pipeline/execution/__init__.py
+        - ../../pipeline/execution/executors.py
+        - ../../pipeline/execution/ray_executor.py
+        - ../../pipeline/execution/work.py
+        - ../../pipeline/features/__init__.py
+        - ../../pipeline/features/encoder.py
+        - ../../pipeline/features/ground_truth.py
+        - ../../pipeline/features/models/__init__.py
+        - ../../pipeline/features/models/depth.py
+        - ../../pipeline/features/models/grounded_sam2.py
+        - ../../pipeline/features/models/loading.py
+        - ../../pipeline/interrupts.py
+        - ../../pipeline/params_yaml.py
+        - ../../pipeline/samples/__init__.py
+        - ../../pipeline/samples/hdf5.py
+        - ../../pipeline/samples/instances.py
+        - ../../pipeline/samples/render.py
+        - ../../pipeline/samples/scene.py
+        - ../../pipeline/schema.py
+        - ../../pipeline/sources/__init__.py
+        - ../../pipeline/sources/bag_files.py
+        - ../../pipeline/sources/digest.py
+        - ../../pipeline/sources/hdf5.py
+        - ../../pipeline/sources/hdf5_access.py
+        - ../../pipeline/sources/nonfinite.py
+        - ../../pipeline/sources/resample.py
+        - ../../pipeline/sources/rosbag.py
+        - ../../pipeline/stages/__init__.py
+        - ../../pipeline/stages/assemble.py
+        - ../../pipeline/stages/chain.py
+        - ../../pipeline/stages/common.py
+        - ../../pipeline/stages/depth.py
+        - ../../pipeline/stages/ground_truth.py
+        - ../../pipeline/stages/report.py
+        - ../../pipeline/stages/runner.py
+        - ../../pipeline/stages/segment.py
+        - ../../pipeline/stages/tasks.py
+        - ../../pipeline/store/__init__.py
+        - ../../pipeline/store/codecs.py
+        - ../../pipeline/store/identity.py
+        - ../../pipeline/store/manifest.py
+        - ../../pipeline/store/outputs.py
+        - ../../pipeline/store/reader.py
+        - ../../pipeline/store/stats.py
+        - ../../pipeline/store/writer.py
+        - ../../s2-zarr-codecs/s2_zarr_codecs/__init__.py
+        - ../../trainer/__init__.py
+        - ../../trainer/checkpoint.py
+        - ../../trainer/data.py
+        - ../../trainer/episodes.py
+        - ../../trainer/evaluate.py
+        - ../../trainer/model.py
+        - ../../trainer/normalize.py
+        - ../../trainer/policy.py
+        - ../../trainer/sim.py
+        - ../../trainer/train.py
+        - ../../trainer/windows.py
         - ../transfer.py
-        - ../../pipeline
-        - ../../trainer
       metrics:
         - metrics/transfer-${item}.json:
             cache: false
