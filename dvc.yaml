@@ -59,6 +59,7 @@ stages:
         - pipeline/execution/__init__.py
         - pipeline/execution/executors.py
         - pipeline/execution/ray_executor.py
+        - pipeline/execution/threads.py
         - pipeline/execution/work.py
         - pipeline/features/__init__.py
         - pipeline/features/encoder.py
@@ -109,6 +110,7 @@ stages:
         - pipeline/execution/__init__.py
         - pipeline/execution/executors.py
         - pipeline/execution/ray_executor.py
+        - pipeline/execution/threads.py
         - pipeline/execution/work.py
         - pipeline/features/__init__.py
         - pipeline/features/encoder.py
@@ -204,10 +206,7 @@ stages:
         - pipeline/config.py
         - pipeline/errors.py
         - pipeline/features/__init__.py
-        - pipeline/features/encoder.py
         - pipeline/features/models/__init__.py
-        - pipeline/features/models/depth.py
-        - pipeline/features/models/grounded_sam2.py
         - pipeline/features/models/loading.py
         - pipeline/interrupts.py
         - pipeline/params_yaml.py
@@ -229,11 +228,11 @@ stages:
         - trainer/checkpoint.py
         - trainer/data.py
         - trainer/episodes.py
-        - trainer/evaluate.py
         - trainer/model.py
         - trainer/normalize.py
-        - trainer/policy.py
-        - trainer/stages.py
+        - trainer/stages/__init__.py
+        - trainer/stages/common.py
+        - trainer/stages/train.py
         - trainer/train.py
         - trainer/windows.py
       params:
@@ -314,7 +313,9 @@ stages:
         - trainer/model.py
         - trainer/normalize.py
         - trainer/policy.py
-        - trainer/stages.py
+        - trainer/stages/__init__.py
+        - trainer/stages/common.py
+        - trainer/stages/evaluate.py
         - trainer/train.py
         - trainer/windows.py
       params:

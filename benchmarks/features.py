@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from pipeline.config import DepthConfig, ModelsConfig, SegmentConfig
-from pipeline.features import SpatialSemanticEncoder
+from pipeline.features.encoder import SpatialSemanticEncoder
 from pipeline.features.models.grounded_sam2 import frames_nchw, normalize_prompt
 from pipeline.features.models.loading import SMOKE_MARKER
 from pipeline.features.models.tiny import marker, save_depth, save_detector, save_segmenter

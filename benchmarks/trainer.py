@@ -34,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.features import build_models, make_frames
 from pipeline import schema
 from pipeline.config import DepthConfig, ExperimentConfig, ModelsConfig, SegmentConfig
-from pipeline.features import SpatialSemanticEncoder
+from pipeline.features.encoder import SpatialSemanticEncoder
 from pipeline.store import StoreWriter, stats
 from trainer.data import load_experiment
 from trainer.model import diffusion_loss, make_scheduler

@@ -213,7 +213,7 @@ class RayConfig:
     Episodes are cut into tasks of at most `frames_per_task` frames, which bounds memory.
     `enabled: false` runs the models in the stage's own process instead (no Ray start-up: small
     jobs, laptops, tests); the stores are the same bytes either way (same batches, same
-    thread rule: `pipeline.derived.tasks.model_threads`).
+    thread rule: `pipeline.execution.threads.model_threads`).
     """
 
     enabled: bool = True

@@ -11,7 +11,7 @@ Errors are one line on stderr, exit status 2 (pipeline/stages/runner.py).
 import sys
 
 from pipeline.stages.runner import main
-from trainer.stages import EVALUATE_STAGE
+from trainer.stages.evaluate import EVALUATE_STAGE
 
 if __name__ == "__main__":
     sys.exit(main(EVALUATE_STAGE, doc=__doc__))

@@ -13,7 +13,7 @@ summary to --metrics and the loss log to --plot. Errors are one line on stderr, 
 import sys
 
 from pipeline.stages.runner import main
-from trainer.stages import TRAIN_STAGE
+from trainer.stages.train import TRAIN_STAGE
 
 if __name__ == "__main__":
     sys.exit(main(TRAIN_STAGE, doc=__doc__))

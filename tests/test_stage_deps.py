@@ -38,12 +38,12 @@ def test_dvc_yaml_code_deps_are_the_import_closure() -> None:
 def test_closure_follows_lazy_imports_packages_and_the_codec_package() -> None:
     code = _code()
     # run_stage imports pipeline.sources inside a function; that package picks its importer
-    # with importlib from a dict of module names; storage.py chooses the codec.
+    # with importlib from a dict of module names; store/codecs.py chooses the codec.
     for path in (
         "pipeline/__init__.py",
         "pipeline/sources/__init__.py",
         "pipeline/sources/hdf5.py",
-        "pipeline/storage.py",
+        "pipeline/store/codecs.py",
         "s2-zarr-codecs/s2_zarr_codecs/__init__.py",
         "stages/import_source.py",
     ):
@@ -52,7 +52,7 @@ def test_closure_follows_lazy_imports_packages_and_the_codec_package() -> None:
     assert "stages/train.py" not in code["import"]
     assert {"trainer/model.py", "trainer/__init__.py"} <= code["train"]
     transfer = _code("benchmarks/dvc/dvc.yaml")["transfer"]
-    assert {"../transfer.py", "../../trainer/sim.py", "../../pipeline/store.py"} <= transfer
+    assert {"../transfer.py", "../../trainer/sim.py", "../../pipeline/store/reader.py"} <= transfer
 
 
 def test_dvc_status_follows_the_closure(tmp_path: Path) -> None:
@@ -74,7 +74,7 @@ def test_dvc_status_follows_the_closure(tmp_path: Path) -> None:
     loaded = json.loads(run(repo, sys.executable, "-c", wrapper).stdout.splitlines()[-1])
     files = {stage_deps.module_file(m, None) for m in loaded}
     used = {str(f.relative_to(REPO)) for f in files if f is not None}
-    assert "pipeline/sources/hdf5.py" in used and "pipeline/storage.py" in used
+    assert "pipeline/sources/hdf5.py" in used and "pipeline/store/codecs.py" in used
     assert used - _code()["import"] == set()
 
     # Outside the import stage's closure: the stage stays up to date.
@@ -82,8 +82,8 @@ def test_dvc_status_follows_the_closure(tmp_path: Path) -> None:
         f.write("# an edit\n")
     assert json.loads(dvc(repo, "status", "--json", "import").stdout) == {}
     # Inside it (the codec choice, which no hand-kept list had): the stage is stale.
-    with (repo / "pipeline/storage.py").open("a") as f:
+    with (repo / "pipeline/store/codecs.py").open("a") as f:
         f.write("# an edit\n")
     assert json.loads(dvc(repo, "status", "--json", "import").stdout) == {
-        "import@rice": [{"changed deps": {"pipeline/storage.py": "modified"}}]
+        "import@rice": [{"changed deps": {"pipeline/store/codecs.py": "modified"}}]
     }

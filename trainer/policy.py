@@ -35,7 +35,12 @@ from pipeline.config import (
     check_prompt,
     parse_section,
 )
-from pipeline.features import SpatialSemanticEncoder, spatial_semantic, stored_depth, stored_mask
+from pipeline.features.encoder import (
+    SpatialSemanticEncoder,
+    spatial_semantic,
+    stored_depth,
+    stored_mask,
+)
 from pipeline.features.models.loading import ROLES, Role, resolve_device
 from trainer.checkpoint import CheckpointError, checkpoint_path, load_checkpoint
 from trainer.episodes import resize_frames

@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from pipeline import schema
 from pipeline.config import DepthConfig, SegmentConfig, parse_section
-from pipeline.features import normalize_prompt, prompt_classes
+from pipeline.features.encoder import normalize_prompt, prompt_classes
 from pipeline.features.ground_truth import GroundTruthEncoder
 from pipeline.samples import scene
 from trainer.policy import S2Policy

@@ -20,6 +20,7 @@ stages:
         - ../../pipeline/execution/__init__.py
         - ../../pipeline/execution/executors.py
         - ../../pipeline/execution/ray_executor.py
+        - ../../pipeline/execution/threads.py
         - ../../pipeline/execution/work.py
         - ../../pipeline/features/__init__.py
         - ../../pipeline/features/encoder.py

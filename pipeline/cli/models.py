@@ -217,7 +217,7 @@ def check_picture_path(out: Path, source: Path) -> None:
 
 
 def _cmd_features(args: argparse.Namespace) -> int:
-    from pipeline.features import SMOKE_WARNING, SpatialSemanticEncoder
+    from pipeline.features.encoder import SMOKE_WARNING, SpatialSemanticEncoder
 
     _quiet_transformers()
     params = _params(args.params)

@@ -4,7 +4,8 @@ Below the stages that use it and above the store: it knows work items and execut
 models. `ray_executor` is the only module of the project that imports Ray.
 """
 
-from pipeline.execution.executors import LocalExecutor, executor_for, model_threads, torch_threads
+from pipeline.execution.executors import LocalExecutor, executor_for
+from pipeline.execution.threads import model_threads, torch_threads
 from pipeline.execution.work import Executor, Result, Task, WorkItem, plan_items, run_tasks
 
 __all__ = [

@@ -1,39 +1,16 @@
 """Executors: where a task's work items run. `LocalExecutor` here, in this process;
 `RayExecutor` (`ray_executor.py`) on an actor pool. `executor_for` picks one from `ray.*`, and
-`model_threads` is the one torch thread rule both follow, so they compute the same bytes."""
+`threads.model_threads` is the one torch thread rule both follow, so they compute the same
+bytes."""
 
 from __future__ import annotations
 
 import contextlib
-import os
 from collections.abc import Iterator, Sequence
 
 from pipeline.config import RayConfig
+from pipeline.execution.threads import model_threads, torch_threads
 from pipeline.execution.work import Executor, Result, Task, WorkItem
-
-
-def model_threads(ray: RayConfig) -> int:
-    """torch threads for model work, in a Ray actor and in a local run alike:
-    `ray.threads_per_actor`, else this node's cores shared among `ray.actors`."""
-    if ray.threads_per_actor is not None:
-        return ray.threads_per_actor
-    return max(1, (os.cpu_count() or 1) // ray.actors)
-
-
-@contextlib.contextmanager
-def torch_threads(threads: int | None) -> Iterator[None]:
-    """torch on `threads` threads inside the block (None: as the caller set it), then back."""
-    if threads is None:
-        yield
-        return
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 class LocalExecutor:

@@ -6,7 +6,7 @@ error and Ctrl-C included. `map` streams items through Ray Data: one work item a
 pool of actors (`compute=ActorPoolStrategy`) that each load the model once, results back in
 item order (`preserve_order`), so the driver alone writes the store. Each actor reads its own
 frames from the store; two calls run in it at once, so reading the next item overlaps with
-inference on this one (`pipeline.derived.tasks._Worker` serialises the model). Ray would run
+inference on this one (`pipeline.stages.tasks` serialises the model). Ray would run
 torch on `num_cpus` threads in an actor; the thread count is set explicitly instead.
 
 A worker that dies (a node lost, an out-of-memory kill) is restarted and its item retried:
@@ -29,7 +29,8 @@ import numpy as np
 from pipeline import errors
 from pipeline.config import RayConfig
 from pipeline.errors import S2Error
-from pipeline.execution import Result, Task, WorkItem, model_threads
+from pipeline.execution.threads import model_threads
+from pipeline.execution.work import Result, Task, WorkItem
 
 log = logging.getLogger(__name__)
 

@@ -28,7 +28,7 @@ import numpy as np
 from pipeline import schema
 from pipeline.config import DepthConfig, SegmentConfig
 from pipeline.errors import ConfigError, StoreError
-from pipeline.features import (
+from pipeline.features.encoder import (
     MaskResult,
     normalize_depth,
     prompt_classes,

@@ -20,7 +20,7 @@ from tqdm import tqdm
 from pipeline import config, schema
 from pipeline.config import AssembleStage
 from pipeline.errors import StoreError
-from pipeline.features import normalize_prompt
+from pipeline.features.encoder import normalize_prompt
 from pipeline.stages.report import StageReport
 from pipeline.stages.runner import Stage
 from pipeline.store import Store, StoreWriter, stats

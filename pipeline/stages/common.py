@@ -16,7 +16,7 @@ from pipeline.execution import (
     plan_items,
     run_tasks,
 )
-from pipeline.features import SMOKE_WARNING
+from pipeline.features.encoder import SMOKE_WARNING
 from pipeline.stages.report import StageReport
 from pipeline.store import Store, StoreWriter
 

@@ -13,7 +13,7 @@ from pathlib import Path
 from pipeline import config, schema
 from pipeline.config import DepthStage, to_dict
 from pipeline.execution import Executor, executor_for
-from pipeline.features import SpatialSemanticEncoder
+from pipeline.features.encoder import SpatialSemanticEncoder
 from pipeline.features.models.loading import absolute
 from pipeline.stages import ground_truth
 from pipeline.stages.common import run_model_stage, select_cameras

@@ -23,7 +23,7 @@ from tqdm import tqdm
 from pipeline import schema
 from pipeline.config import DepthStage, SegmentStage, check_prompt, to_dict
 from pipeline.errors import StoreError
-from pipeline.features import normalize_prompt, prompt_classes, stored_depth, stored_mask
+from pipeline.features.encoder import normalize_prompt, prompt_classes, stored_depth, stored_mask
 from pipeline.features.ground_truth import GroundTruthEncoder, class_ids, recorded_class_names
 from pipeline.stages.common import select_cameras
 from pipeline.stages.report import StageReport

@@ -13,7 +13,7 @@ from pathlib import Path
 from pipeline import config, schema
 from pipeline.config import SegmentStage, check_prompt, to_dict
 from pipeline.execution import Executor, Result, executor_for
-from pipeline.features import SpatialSemanticEncoder, normalize_prompt, prompt_classes
+from pipeline.features.encoder import SpatialSemanticEncoder, normalize_prompt, prompt_classes
 from pipeline.features.models.loading import absolute
 from pipeline.stages import ground_truth
 from pipeline.stages.common import run_model_stage, select_cameras

@@ -16,7 +16,12 @@ import numpy as np
 from pipeline import schema
 from pipeline.config import DepthConfig, ModelsConfig, SegmentConfig
 from pipeline.execution import Result, WorkItem
-from pipeline.features import SpatialSemanticEncoder, normalize_depth, stored_depth, stored_mask
+from pipeline.features.encoder import (
+    SpatialSemanticEncoder,
+    normalize_depth,
+    stored_depth,
+    stored_mask,
+)
 from pipeline.store import Store
 
 

@@ -14,7 +14,8 @@ import yaml
 from pipeline.stages import assemble, depth, importing, segment
 from pipeline.stages.runner import Stage
 from tests.conftest import REPO
-from trainer import stages as trainer_stages
+from trainer.stages.evaluate import EVALUATE_STAGE
+from trainer.stages.train import TRAIN_STAGE
 
 SPECS: dict[str, Stage] = {
     s.group: s
@@ -23,8 +24,8 @@ SPECS: dict[str, Stage] = {
         depth.STAGE,
         segment.STAGE,
         assemble.STAGE,
-        trainer_stages.TRAIN_STAGE,
-        trainer_stages.EVALUATE_STAGE,
+        TRAIN_STAGE,
+        EVALUATE_STAGE,
     )
 }
 

@@ -24,7 +24,7 @@ from pipeline.config import (
 )
 from pipeline.errors import ConfigError, StoreError
 from pipeline.execution import LocalExecutor
-from pipeline.features import SpatialSemanticEncoder, normalize_depth, stored_mask
+from pipeline.features.encoder import SpatialSemanticEncoder, normalize_depth, stored_mask
 from pipeline.samples.hdf5 import write_sample_hdf5
 from pipeline.sources.hdf5 import import_hdf5
 from pipeline.stages.assemble import build_dataset

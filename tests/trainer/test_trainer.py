@@ -26,7 +26,7 @@ from trainer.data import load_eval_set, load_experiment
 from trainer.evaluate import evaluate, evaluate_set
 from trainer.model import ModelSpec
 from trainer.policy import S2Policy
-from trainer.stages import TRAIN_STAGE
+from trainer.stages.train import TRAIN_STAGE
 from trainer.train import Trainer, train
 
 SMALL = {
