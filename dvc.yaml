@@ -15,7 +15,7 @@ stages:
         - pipeline/sources
         - pipeline/store.py
         - pipeline/schema.py
-        - pipeline/config.py
+        - pipeline/config
       params:
         - sources.${key}
       outs:
@@ -38,7 +38,7 @@ stages:
         - pipeline/models
         - pipeline/store.py
         - pipeline/schema.py
-        - pipeline/config.py
+        - pipeline/config
       params:
         - depth
         - models.depth
@@ -64,7 +64,7 @@ stages:
         - pipeline/models
         - pipeline/store.py
         - pipeline/schema.py
-        - pipeline/config.py
+        - pipeline/config
       params:
         - variants.${key}
         - segment
@@ -91,7 +91,7 @@ stages:
         - pipeline/stats.py
         - pipeline/store.py
         - pipeline/schema.py
-        - pipeline/config.py
+        - pipeline/config
       params:
         - variants.${key}
       outs:
@@ -100,7 +100,7 @@ stages:
   # An experiment trains on its variant's dataset. `[rgb]` experiments read the camera of the
   # imported store that dataset was built from (checked to be it); DVC cannot name that store
   # per experiment (no lookup of variants.<variant>.source), so the dataset stands for it.
-  # Only the training keys are listed: editing eval_on or inference_steps never retrains.
+  # Only the variant and the `train` dict are listed: editing `eval` never retrains.
   train:
     foreach: ${experiments}
     do:
@@ -120,29 +120,10 @@ stages:
         - pipeline/stats.py
         - pipeline/store.py
         - pipeline/schema.py
-        - pipeline/config.py
+        - pipeline/config
       params:
         - experiments.${key}.variant
-        - experiments.${key}.obs
-        - experiments.${key}.camera
-        - experiments.${key}.lowdim
-        - experiments.${key}.horizon
-        - experiments.${key}.n_obs_steps
-        - experiments.${key}.n_action_steps
-        - experiments.${key}.val_ratio
-        - experiments.${key}.seed
-        - experiments.${key}.steps
-        - experiments.${key}.batch_size
-        - experiments.${key}.lr
-        - experiments.${key}.warmup_steps
-        - experiments.${key}.down_dims
-        - experiments.${key}.kernel_size
-        - experiments.${key}.n_groups
-        - experiments.${key}.step_embed_dim
-        - experiments.${key}.image_size
-        - experiments.${key}.crop
-        - experiments.${key}.pool
-        - experiments.${key}.resnet_widths
+        - experiments.${key}.train
       outs:
         - models/${key}
       metrics:
@@ -172,11 +153,10 @@ stages:
         - pipeline/features.py
         - pipeline/store.py
         - pipeline/schema.py
-        - pipeline/config.py
+        - pipeline/config
       params:
-        - experiments.${key}.eval_on
-        - experiments.${key}.inference_steps
-        - experiments.${key}.eval_windows
+        - experiments.${key}.variant
+        - experiments.${key}.eval
       metrics:
         - metrics/${key}/eval.json:
             cache: false

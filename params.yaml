@@ -1,4 +1,4 @@
-# Parameters of the pipeline. Each section is validated by pipeline/config.py: a misspelt or
+# Parameters of the pipeline. Each section is validated by pipeline/config/: a misspelt or
 # unknown key is an error. Names under sources / variants / experiments become paths:
 # lower-case letters, digits, '_' and '-'.
 
@@ -36,57 +36,25 @@ variants:               # a variant = a source seen through a prompt
 
 ray: {address: null, num_gpus_per_actor: 0, actors: 1}   # null: local, or RAY_ADDRESS
 
-# train@<name> -> models/<name>/, evaluate@<name> -> metrics/<name>/. DVC needs every key the
-# train stage lists present here (dvc.yaml lists each training key, so that editing eval_on
-# never retrains); the comments give the defaults where a key is left out elsewhere.
+# train@<name> -> models/<name>/, evaluate@<name> -> metrics/<name>/. An experiment names its
+# variant and holds two dicts, each only what differs from the defaults (the paper's recipe,
+# pipeline/config/experiments.py): `train`, which train@ tracks (a new policy is evaluated
+# again), and `eval`, which only evaluate@ tracks: editing it never retrains. Both must be
+# present, `{}` if empty (DVC refuses a listed key that is missing). `<<: *sample` takes
+# s2_rice's training keys: editing those retrains both; a key written beside it overrides it
+# for that experiment only: rgb_rice, s2_rice but one key, is four lines.
 experiments:
-  s2_rice:                      # S²-Diffusion: mask + depth channels
+  s2_rice:                      # S²-Diffusion: mask + depth channels (the default obs)
     variant: rice
-    obs: [mask, depth]
-    eval_on: [cereal]           # evaluate@ also on these variants (category transfer)
-    camera: null                # null: the dataset's first camera (the wrist camera here)
-    lowdim: null                # null: every low-dim array
-    horizon: 16
-    n_obs_steps: 2
-    n_action_steps: 8
-    val_ratio: 0.1              # used where the source has no train/valid filter keys
-    seed: 0
-    steps: 100                  # short, for the sample (the paper trains far longer)
-    batch_size: 16
-    lr: 1.0e-4
-    warmup_steps: 10            # the paper: 500
-    down_dims: [64, 128, 256]   # diffusion_policy's CNN: [256, 512, 1024]
-    kernel_size: 5
-    n_groups: 8
-    step_embed_dim: 128
-    image_size: [40, 40]        # [H, W] (null: as stored, 128x128 here); the crop needs >= 33 px
-    crop: 0.9                   # random crops of 0.9 x the side in training, centred after
-    pool: keypoints             # image features: spatial-softmax keypoints, or avg
-    resnet_widths: [64, 128, 256, 512]  # the encoder's stages: ResNet-18
-    inference_steps: 16         # DDIM steps when sampling
-    eval_windows: 128           # windows evaluated per set (evenly spaced); null: all
-  rgb_rice:                      # the RGB diffusion-policy baseline
+    # Short, for the sample (the default after each key):
+    train: &sample
+      steps: 100                # 50000
+      batch_size: 16            # 64
+      warmup_steps: 10          # 500
+      down_dims: [64, 128, 256] # [256, 512, 1024], diffusion_policy's CNN
+      image_size: [40, 40]      # null: as stored (128x128 here); the crop needs >= 33 px
+    eval: {eval_on: [cereal], eval_windows: 128}  # + cereal (category transfer); default 256
+  rgb_rice:                     # the RGB diffusion-policy baseline: s2_rice's recipe on RGB
     variant: rice
-    obs: [rgb]
-    eval_on: [cereal]           # evaluate@ also on these variants (category transfer)
-    camera: null                # null: the dataset's first camera (the wrist camera here)
-    lowdim: null                # null: every low-dim array
-    horizon: 16
-    n_obs_steps: 2
-    n_action_steps: 8
-    val_ratio: 0.1              # used where the source has no train/valid filter keys
-    seed: 0
-    steps: 100                  # short, for the sample (the paper trains far longer)
-    batch_size: 16
-    lr: 1.0e-4
-    warmup_steps: 10            # the paper: 500
-    down_dims: [64, 128, 256]   # diffusion_policy's CNN: [256, 512, 1024]
-    kernel_size: 5
-    n_groups: 8
-    step_embed_dim: 128
-    image_size: [40, 40]        # [H, W] (null: as stored, 128x128 here); the crop needs >= 33 px
-    crop: 0.9                   # random crops of 0.9 x the side in training, centred after
-    pool: keypoints             # image features: spatial-softmax keypoints, or avg
-    resnet_widths: [64, 128, 256, 512]  # the encoder's stages: ResNet-18
-    inference_steps: 16         # DDIM steps when sampling
-    eval_windows: 128           # windows evaluated per set (evenly spaced); null: all
+    train: {<<: *sample, obs: [rgb]}
+    eval: {eval_on: [cereal], eval_windows: 128}

@@ -225,7 +225,7 @@ def _cmd_assemble(args: argparse.Namespace) -> int:
 
 
 def _cmd_variant_add(args: argparse.Namespace) -> int:
-    from pipeline.variants import add_variant
+    from pipeline.config.edit import add_variant
 
     entry = add_variant(
         args.params,
@@ -242,7 +242,7 @@ def _cmd_variant_add(args: argparse.Namespace) -> int:
 
 
 def _cmd_variant_list(args: argparse.Namespace) -> int:
-    from pipeline.variants import list_variants
+    from pipeline.config.edit import list_variants
 
     rows = list_variants(args.params, with_status=not args.no_status)
     if args.json:

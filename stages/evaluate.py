@@ -3,7 +3,7 @@
     python stages/evaluate.py EXPERIMENT --model models/EXPERIMENT --datasets data/datasets \
         --plots metrics/EXPERIMENT/eval_by_step --out metrics/EXPERIMENT/eval.json
 
-Reads `experiments.<EXPERIMENT>.eval_on`, `.inference_steps` and `.eval_windows`; evaluates on
+Reads `experiments.<EXPERIMENT>.eval` (eval_on, inference_steps, eval_windows); evaluates on
 the training variant's held-out episodes and on every episode of each `eval_on` variant.
 Errors are one line on stderr, exit status 2 (pipeline/run_stage.py).
 """

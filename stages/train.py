@@ -4,7 +4,7 @@
         --metrics metrics/EXPERIMENT/train.json --plot metrics/EXPERIMENT/train_loss.csv \
         --out models/EXPERIMENT
 
-Reads the training keys of `experiments.<EXPERIMENT>`; `[rgb]` experiments read the camera of
+Reads `experiments.<EXPERIMENT>.variant` and `.train`; `[rgb]` experiments read the camera of
 the imported store the dataset was built from. Writes `checkpoint.pt` into --out, the run's
 summary to --metrics and the loss log to --plot. Errors are one line on stderr, exit status 2
 (pipeline/run_stage.py).

@@ -22,6 +22,7 @@ from pipeline.config import (
     parse_params,
     segment_stage,
 )
+from pipeline.config.edit import add_variant
 from pipeline.derived.assemble import build_dataset
 from pipeline.derived.depth import build_depth
 from pipeline.derived.segment import build_masks
@@ -32,7 +33,6 @@ from pipeline.run_stage import main as stage_main
 from pipeline.samples.hdf5 import write_sample_hdf5
 from pipeline.sources.hdf5 import import_hdf5
 from pipeline.store import Store
-from pipeline.variants import add_variant
 from tests.agreement import assert_depth_agrees
 
 CAM = "robot0_eye_in_hand_image"

@@ -326,9 +326,9 @@ def test_encoder_stages_set_the_feature_map_and_old_specs_read_as_resnet18() -> 
 def test_images_too_small_for_keypoints_are_refused(stores: Stores, tmp_path: Path) -> None:
     cfg = small(["mask", "depth"], image_size=[32, 32], crop=0.9)
     data = load_experiment(cfg, dataset=stores.dataset("rice"))
-    with pytest.raises(ConfigError, match=r"experiments\.small: images of 32x32 cropped to 29x29 "
-                       r"give the ResNet a 1x1 feature map, on which spatial-softmax keypoints "
-                       r"carry no information"):  # fmt: skip
+    with pytest.raises(ConfigError, match=r"experiments\.small\.train: images of 32x32 cropped "
+                       r"to 29x29 give the ResNet a 1x1 feature map, on which spatial-softmax "
+                       r"keypoints carry no information"):  # fmt: skip
         train(cfg, data, tmp_path / "out", name="small")
     assert not (tmp_path / "out").exists()
     train(small(["mask", "depth"], image_size=[32, 32], pool="avg", steps=1), data,

@@ -9,7 +9,13 @@ import torch
 import yaml
 
 from pipeline import schema
-from pipeline.config import ExperimentConfig, check_experiment, experiment_keys, parse_params
+from pipeline.config import (
+    ExperimentConfig,
+    check_experiment,
+    experiment_keys,
+    nest_experiment,
+    parse_params,
+)
 from pipeline.errors import ConfigError
 from pipeline.store import Store
 from tests.conftest import REPO
@@ -155,6 +161,8 @@ def test_dvc_yaml_lists_exactly_the_keys_each_stage_reads() -> None:
     for stage in ("train", "evaluate"):
         listed = stages[stage]["do"]["params"]
         assert listed == [f"experiments.${{key}}.{k}" for k in experiment_keys(stage)]
+    assert experiment_keys("train") == ["variant", "train"]
+    assert experiment_keys("evaluate") == ["variant", "eval"]
     params = yaml.safe_load((REPO / "params.yaml").read_text())
     for name, exp in params["experiments"].items():  # DVC needs every listed key present
         missing = set(experiment_keys("train") + experiment_keys("evaluate")) - set(exp)
@@ -164,22 +172,31 @@ def test_dvc_yaml_lists_exactly_the_keys_each_stage_reads() -> None:
 @pytest.mark.parametrize(
     ("change", "message"),
     [
-        ({"obs": ["rgb", "mask"]}, r"obs is \['rgb', 'mask'\]; it must be one of \[mask, depth\]"),
-        ({"obs": ["normals"]}, r"obs\[0\] is 'normals'; allowed: 'mask', 'depth', 'rgb'"),
-        ({"horizon": 10}, r"horizon \(10\) must be divisible by 2\^\(len\(down_dims\) - 1\) = 4"),
-        ({"down_dims": [30, 64]}, r"down_dims is \[30, 64\]; .* multiple of n_groups \(8\)"),
-        ({"resnet_widths": [24, 64]}, r"resnet_widths is \[24, 64\]; .* multiple of 16"),
-        ({"resnet_widths": []}, r"resnet_widths is \[\]; it needs at least one stage"),
-        ({"n_action_steps": 16}, r"n_obs_steps - 1 \+ n_action_steps \(1 \+ 16\) must not"),
-        ({"image_size": [64]}, r"image_size is \[64\]; it must be \[height, width\]"),
-        ({"steps": 0}, r"steps is 0; it must be at least 1"),
-        ({"eval_on": ["wheat"]}, r"eval_on names 'wheat', which is not in variants"),
+        (
+            {"obs": ["rgb", "mask"]},
+            r"train\.obs is \['rgb', 'mask'\]; it must be one of \[mask, depth\]",
+        ),
+        ({"obs": ["normals"]}, r"train\.obs\[0\] is 'normals'; allowed: 'mask', 'depth', 'rgb'"),
+        (
+            {"horizon": 10},
+            r"train\.horizon \(10\) must be divisible by 2\^\(len\(down_dims\) - 1\) = 4",
+        ),
+        ({"down_dims": [30, 64]}, r"train\.down_dims is \[30, 64\]; .* multiple of n_groups \(8\)"),
+        ({"resnet_widths": [24, 64]}, r"train\.resnet_widths is \[24, 64\]; .* multiple of 16"),
+        ({"resnet_widths": []}, r"train\.resnet_widths is \[\]; it needs at least one stage"),
+        ({"n_action_steps": 16}, r"train: n_obs_steps - 1 \+ n_action_steps \(1 \+ 16\) must not"),
+        ({"image_size": [64]}, r"train\.image_size is \[64\]; it must be \[height, width\]"),
+        ({"steps": 0}, r"train\.steps is 0; it must be at least 1"),
+        ({"eval_on": ["wheat"]}, r"eval\.eval_on names 'wheat', which is not in variants"),
+        ({"variant": "wheat"}, r"variant names 'wheat', which is not in variants"),
     ],
 )
 def test_experiment_params_are_checked(change: dict[str, object], message: str) -> None:
     params = yaml.safe_load((REPO / "params.yaml").read_text())
-    params["experiments"]["s2_rice"].update(change)
-    with pytest.raises(ConfigError, match=r"params.yaml: experiments\.s2_rice" + ".*" + message):
+    for key, value in nest_experiment(change).items():  # each key into its own dict
+        exp = params["experiments"]["s2_rice"]
+        exp[key] = {**exp[key], **value} if isinstance(value, dict) else value
+    with pytest.raises(ConfigError, match=r"params.yaml: experiments\.s2_rice\." + message):
         parse_params(params)
 
 

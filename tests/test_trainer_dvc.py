@@ -1,5 +1,9 @@
 """train@ and evaluate@ in a real DVC repository: repro, metrics side by side, `dvc exp run -S`
-re-running exactly the stages a key belongs to.
+re-running exactly the stages a key belongs to (`experiments.X.train.*`: train@X and
+evaluate@X; `experiments.X.eval.*`: evaluate@X only), and a four-line experiment.
+
+params.yaml is the repository's own, edited with ruamel's round trip as `dvc exp run -S` edits
+it, so its anchors (rgb_rice's `train: {<<: *sample, ...}`) go through DVC as users write them.
 
 The feature stages' outputs are built by the library (tests/trainer_stores.py) and recorded
 with `dvc commit`, so only the trainer's stages run here."""
@@ -14,8 +18,8 @@ import sys
 from pathlib import Path
 
 import pytest
-import yaml
 
+from pipeline.config import load_params, nest_experiment, section_keys
 from tests.conftest import REPO
 from tests.test_trainer import SMALL
 from tests.trainer_stores import CAMERA, VARIANTS, Stores
@@ -49,7 +53,10 @@ def repo(tmp_path_factory: pytest.TempPathFactory, trainer_stores: Stores) -> Pa
     shutil.copy(REPO / "dvc.yaml", repo / "dvc.yaml")
     for name in ("stages", "pipeline", "trainer"):
         shutil.copytree(REPO / name, repo / name, ignore=shutil.ignore_patterns("__pycache__"))
-    params = yaml.safe_load((REPO / "params.yaml").read_text())
+    from ruamel.yaml import YAML
+
+    rt = YAML()  # round trip: keeps params.yaml's anchors and merge keys
+    params = rt.load((REPO / "params.yaml").read_text())
     params["sources"] = {
         s: {"kind": "hdf5", "path": f"data/raw/{s}.hdf5", "cameras": [CAMERA]}
         for s, _, _ in VARIANTS.values()
@@ -57,9 +64,14 @@ def repo(tmp_path_factory: pytest.TempPathFactory, trainer_stores: Stores) -> Pa
     params["variants"] = {v: {"source": s, "prompt": p} for v, (s, p, _) in VARIANTS.items()}
     params["segment"].update(box_threshold=0.0, max_detections=4, batch_size=4)
     params["depth"]["batch_size"] = 4
+    small = nest_experiment({**SMALL, "steps": 3, "eval_windows": 8})
+    params["experiments"]["s2_rice"]["train"].update(small["train"])  # the anchor rgb merges
     for exp in params["experiments"].values():
-        exp.update({**SMALL, "steps": 3, "eval_windows": 8})
-    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+        exp["eval"].update(small["eval"])
+    with (repo / "params.yaml").open("w") as f:
+        rt.dump(params, f)
+    exps = load_params(repo / "params.yaml").experiments
+    assert exps["rgb_rice"].steps == 3 and exps["rgb_rice"].obs == ["rgb"]  # merged
     _run(repo, "git", "init", "-q")
     dvc(repo, "init", "-q")
     dvc(repo, "config", "core.analytics", "false")
@@ -92,11 +104,40 @@ def test_repro_trains_and_evaluates_then_exp_run_reruns_only_its_stages(repo: Pa
         "exp",
         "run",
         "-S",
-        "experiments.s2_rice.steps=5",
+        "experiments.rgb_rice.train.steps=5",  # beside rgb_rice's `<<: *sample`: its own
         "-S",
-        "experiments.rgb_rice.eval_windows=4",
+        "experiments.s2_rice.eval.eval_windows=4",
     )
     ran = {line.split("'")[1] for line in out.splitlines() if line.startswith("Running stage")}
-    assert ran == {"train@s2_rice", "evaluate@s2_rice", "evaluate@rgb_rice"}  # rgb not retrained
-    assert json.loads((repo / "metrics/s2_rice/train.json").read_text())["steps"] == 5
-    assert json.loads((repo / "metrics/rgb_rice/eval.json").read_text())["cereal"]["windows"] == 4
+    assert ran == {"train@rgb_rice", "evaluate@rgb_rice", "evaluate@s2_rice"}  # s2 not retrained
+    assert json.loads((repo / "metrics/rgb_rice/train.json").read_text())["steps"] == 5
+    assert json.loads((repo / "metrics/s2_rice/train.json").read_text())["steps"] == 3
+    assert json.loads((repo / "metrics/s2_rice/eval.json").read_text())["cereal"]["windows"] == 4
+
+
+FOUR_LINES = """\
+  s2_seed1:
+    variant: rice
+    train: {<<: *sample, seed: 1}
+    eval: {}
+"""
+
+
+def test_an_experiment_in_four_lines_runs_its_own_two_stages(repo: Path) -> None:
+    """s2_rice but the seed, evaluated with the defaults (`eval: {}`: no transfer set)."""
+    dvc(repo, "repro")  # whatever the test before left to do
+    text = (repo / "params.yaml").read_text()
+    assert text.rstrip().splitlines()[-1].startswith("    eval:")  # experiments come last
+    (repo / "params.yaml").write_text(text + FOUR_LINES)
+    out = dvc(repo, "repro")
+    ran = {line.split("'")[1] for line in out.splitlines() if line.startswith("Running stage")}
+    assert ran == {"train@s2_seed1", "evaluate@s2_seed1"}
+    from trainer.checkpoint import load_checkpoint
+
+    a, b = (load_checkpoint(repo / "models" / e)["config"] for e in ("s2_rice", "s2_seed1"))
+    assert {k for k in section_keys("train") if a[k] != b[k]} == {"seed"}
+    assert (b["seed"], b["eval_on"], b["eval_windows"], b["inference_steps"]) == (1, [], 256, 16)
+    metrics = json.loads((repo / "metrics/s2_seed1/eval.json").read_text())
+    assert "held_out" in metrics and "cereal" not in metrics
+    lock = (repo / "dvc.lock").read_text()
+    assert "experiments.s2_seed1.eval: {}" in lock  # DVC tracks the empty dict

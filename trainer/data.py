@@ -525,7 +525,7 @@ def load_experiment(
 ) -> ExperimentData:
     """The training and held-out windows of experiment `name`, with the normaliser fitted on
     the training episodes."""
-    where = f"experiments.{name}"
+    where = f"experiments.{name}.train"  # camera, lowdim: its training keys
     source = open_source(
         cfg.obs,
         cfg.camera,

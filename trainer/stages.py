@@ -1,11 +1,11 @@
 """The trainer's DVC stages, train@<experiment> and evaluate@<experiment>, as `Stage` specs for
 `pipeline.run_stage.main` (which may not import the trainer, so they are defined here).
 
-train@NAME reads `experiments.NAME` (the keys `pipeline.config.experiment_keys("train")`
-names) and the variant's dataset; for `[rgb]` the dataset stands for the imported store it was
-built from, whose camera is read. evaluate@NAME reads the evaluation keys, the checkpoint and
-the datasets folder, in which it takes the training variant's dataset (held-out episodes) and
-each `eval_on` variant's.
+train@NAME reads `experiments.NAME.variant` and `.train` (what
+`pipeline.config.experiment_keys("train")` names) and the variant's dataset; for `[rgb]` the
+dataset stands for the imported store it was built from, whose camera is read. evaluate@NAME
+reads `.variant` and `.eval`, the checkpoint and the datasets folder, in which it takes the
+training variant's dataset (held-out episodes) and each `eval_on` variant's.
 """
 
 from __future__ import annotations

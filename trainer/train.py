@@ -78,7 +78,7 @@ def model_spec(cfg: ExperimentConfig, record: dict[str, Any], name: str = "") ->
     if spec.pool == "keypoints" and min(spec.feature_hw) < 2:
         ch, cw = spec.crop_hw
         raise ConfigError(
-            f"experiments.{name or '<name>'}: images of {h}x{w} cropped to {ch}x{cw} give "
+            f"experiments.{name or '<name>'}.train: images of {h}x{w} cropped to {ch}x{cw} give "
             f"the ResNet a {spec.feature_hw[0]}x{spec.feature_hw[1]} feature map, on which "
             "spatial-softmax keypoints carry no information: set image_size so that the crop "
             "is at least 33 pixels a side for ResNet-18 (image_size [40, 40] at crop 0.9), "

@@ -1,0 +1,111 @@
+"""params.yaml: the only reader of it, cut by concern.
+
+- `sections`: one frozen dataclass per section (what a key may hold, its default);
+- `experiments`: `ExperimentConfig` and where each of its keys sits (`train` / `eval` dicts);
+- `parse`: the checks (types, ranges, dotted-key errors) and `load_params`;
+- `stages`: what each DVC stage reads of the validated `Params`;
+- `yaml_file`: the file's bytes into plain data, safely (duplicate keys, alias bombs...);
+- `edit`: `s2 variant add/list`, editing params.yaml in place (import it from there).
+
+Every name a caller needs is re-exported here, so `from pipeline.config import X` is the one
+spelling outside this package. DVC tracks the same keys granularly (see dvc.yaml), so a stage
+reads only its own section.
+"""
+
+from pipeline.config.experiments import (
+    EVALUATE,
+    OBS_MODES,
+    SECTIONS,
+    TRAIN,
+    ExperimentConfig,
+    Obs,
+    check_experiment,
+    experiment_key,
+    experiment_keys,
+    nest_experiment,
+    section_keys,
+)
+from pipeline.config.parse import (
+    NAME_RE,
+    Label,
+    check_name,
+    check_prompt,
+    flag,
+    load_params,
+    parse_params,
+    parse_section,
+    to_dict,
+)
+from pipeline.config.sections import (
+    BagSourceConfig,
+    DepthConfig,
+    FeatureMethod,
+    Hdf5SourceConfig,
+    ImageCodec,
+    ModelRef,
+    ModelsConfig,
+    Params,
+    RayConfig,
+    SegmentConfig,
+    SourceConfig,
+    StorageConfig,
+    VariantConfig,
+)
+from pipeline.config.stages import (
+    AssembleStage,
+    DepthStage,
+    SegmentStage,
+    assemble_stage,
+    depth_stage,
+    experiment,
+    segment_stage,
+    source_stage,
+)
+from pipeline.config.yaml_file import load_yaml
+from pipeline.errors import ConfigError  # `config.ConfigError`, as callers spell it
+
+__all__ = [
+    "EVALUATE",
+    "NAME_RE",
+    "OBS_MODES",
+    "SECTIONS",
+    "TRAIN",
+    "AssembleStage",
+    "BagSourceConfig",
+    "ConfigError",
+    "DepthConfig",
+    "DepthStage",
+    "ExperimentConfig",
+    "FeatureMethod",
+    "Hdf5SourceConfig",
+    "ImageCodec",
+    "Label",
+    "ModelRef",
+    "ModelsConfig",
+    "Obs",
+    "Params",
+    "RayConfig",
+    "SegmentConfig",
+    "SegmentStage",
+    "SourceConfig",
+    "StorageConfig",
+    "VariantConfig",
+    "assemble_stage",
+    "check_experiment",
+    "check_name",
+    "check_prompt",
+    "depth_stage",
+    "experiment",
+    "experiment_key",
+    "experiment_keys",
+    "flag",
+    "load_params",
+    "load_yaml",
+    "nest_experiment",
+    "parse_params",
+    "parse_section",
+    "section_keys",
+    "segment_stage",
+    "source_stage",
+    "to_dict",
+]

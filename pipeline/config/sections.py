@@ -1,0 +1,200 @@
+"""params.yaml's sections, one frozen dataclass each: what a key may hold and its default.
+
+The annotations are the schema: `pipeline.config.parse` checks a mapping against them (types,
+`Literal` choices, `range` metadata) and builds these classes, so a section is typed and
+validated by the time any stage reads it. Nothing here reads a file.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from pipeline.config.experiments import ExperimentConfig
+
+
+@dataclass(frozen=True)
+class ModelRef:
+    """A model: a Hugging Face id (with revision) or a local directory.
+
+    `id` is read as a directory when it starts with `/`, `./`, `../` or `~`, or names an existing
+    directory; otherwise it is a Hub id looked up offline in the Hugging Face cache.
+    """
+
+    id: str
+    revision: str = "main"
+
+
+@dataclass(frozen=True)
+class ModelsConfig:
+    """The three models; `dir` (e.g. what `s2 models tiny DIR` wrote) overrides all three.
+
+    With `dir` set, the models load from `dir/detector`, `dir/segmenter` and `dir/depth`.
+    """
+
+    detector: ModelRef = ModelRef("IDEA-Research/grounding-dino-tiny")
+    segmenter: ModelRef = ModelRef("facebook/sam2.1-hiera-tiny")
+    depth: ModelRef = ModelRef("depth-anything/Depth-Anything-V2-Small-hf")
+    dir: str | None = None
+
+
+ImageCodec = Literal["lz4", "zstd", "jpegxl", "h264"]
+
+
+@dataclass(frozen=True)
+class StorageConfig:
+    """How an import stores its camera frames (README, "Storage and codecs", has the figures).
+
+    `images`: `jpegxl` lossless JPEG-XL (the default: about half the raw size on camera frames);
+    `zstd` Blosc zstd with bit shuffling (lossless, opens with zarr alone); `lz4` Blosc lz4
+    (lossless, fastest, barely compresses noisy frames); `h264` H.264 in RGB at `crf`, lossy, for
+    camera frames only: masks, depth, low-dim and actions are always stored losslessly.
+    `chunk_frames`: frames per chunk (null: the layout's rule; h264 codes each chunk as one
+    group of pictures).
+    """
+
+    images: ImageCodec = "jpegxl"
+    crf: int = field(default=14, metadata={"range": (0, 51)})  # h264: 0 lossless .. 51 worst
+    chunk_frames: int | None = field(default=None, metadata={"range": (1, 1024)})
+
+
+@dataclass(frozen=True)
+class Hdf5SourceConfig:
+    """A robomimic / RoboCasa HDF5 file."""
+
+    kind: Literal["hdf5"]
+    path: str
+    cameras: list[str] | None = None  # None: every obs/*_image key
+    lowdim: list[str] | None = None  # None: every other obs/* key
+    filter_key: str | None = None  # import only this mask/<key> subset
+    on_nonfinite: Literal["fail", "keep"] = "fail"  # NaN / inf in actions or obs: refuse, or keep
+    storage: StorageConfig = StorageConfig()  # how the camera frames are stored
+
+
+@dataclass(frozen=True)
+class BagSourceConfig:
+    """A folder of ROS1 / ROS2 bags, one bag per episode, resampled to a fixed rate."""
+
+    kind: Literal["bags"]
+    path: str
+    fps: float = field(
+        metadata={"range": (1e-3, 1e4)}
+    )  # output rate: frames are taken on a fixed grid at this rate
+    image_topic: str  # sensor_msgs Image or CompressedImage -> data/<image_key>
+    state_topic: str | None = None  # -> data/state; None: no state array
+    action_topic: str | None = None  # -> data/action; required to import (schema v1 needs it)
+    image_key: str = "eye_in_hand_image"
+    # Fields that make a vector: '+'-joined paths, e.g. "position", "position+velocity"
+    # (JointState, ordered by joint name), "linear+angular" (Twist[Stamped]),
+    # "position+orientation" (Pose[Stamped]), "data" (Float64MultiArray). None: by type.
+    state_field: str | None = None
+    action_field: str | None = None
+    joint_names: list[str] | None = None  # JointState order; None: as in the first message
+    size: str | None = None  # output image size "HxW"; None: as recorded
+    clock: Literal["header", "log"] = "header"  # align on header stamps or on log time
+    tolerance: float = field(
+        default=0.5, metadata={"range": (0.0, 1e6)}
+    )  # seconds a stream may be stale at a grid time
+    on_gap: Literal["drop", "fail"] = "drop"
+    on_bad_stamp: Literal["log", "fail"] = "log"  # invalid header stamps: use log time, or fail
+    on_nonfinite: Literal["fail", "keep"] = (
+        "fail"  # NaN / inf in a state or action: refuse, or keep
+    )
+    # A bag whose index declares more messages than can be read: refuse, or import what can be
+    # read (the report counts what was lost).
+    on_lost_messages: Literal["fail", "import"] = "fail"
+    storage: StorageConfig = StorageConfig()  # how the camera frames are stored
+
+
+SourceConfig = Hdf5SourceConfig | BagSourceConfig
+
+
+FeatureMethod = Literal["models", "ground_truth"]
+
+
+@dataclass(frozen=True)
+class DepthConfig:
+    """Depth-Anything-V2: relative disparity, resized to the frame, normalised into [0, 1].
+
+    Normalisation is a robust min-max: the `low`/`high` quantiles of a frame (or of an episode)
+    map to 0 and 1, values beyond them are clipped; `low: 0, high: 1` is plain min-max.
+    `method: ground_truth` takes the disparity from the source's own depth maps instead (a
+    simulator's `<camera>_depth`, see `pipeline.ground_truth`), normalised the same way.
+    """
+
+    method: FeatureMethod = "models"
+    normalize: Literal["frame", "episode"] = "frame"
+    low: float = field(default=0.02, metadata={"range": (0.0, 1.0)})
+    high: float = field(default=0.98, metadata={"range": (0.0, 1.0)})
+    batch_size: int = field(default=8, metadata={"range": (1, None)})
+    device: str = "auto"  # auto: CUDA when present, else CPU; or cpu, cuda, cuda:1, ...
+
+
+@dataclass(frozen=True)
+class SegmentConfig:
+    """Grounded-SAM2: Grounding DINO boxes from the prompt, one SAM2 mask per box, fused by max.
+
+    Thresholds default to the Grounded-SAM-2 local demo's. `fuse_mode: binary` fuses masks
+    thresholded at logit 0; `prob` fuses their sigmoid probabilities. The `max_detections`
+    highest-scoring boxes per frame are kept (and stored, padded to that K).
+    `detector_size` is Grounding DINO's shortest image edge (None: the processor's, 800).
+    `method: ground_truth` takes the prompt classes' pixels from the source's own segmentation
+    (a simulator's `<camera>_segmentation_<kind>`, see `pipeline.ground_truth`) instead of
+    running the models; the thresholds and `fuse_mode` then do not apply.
+    """
+
+    method: FeatureMethod = "models"
+    box_threshold: float = field(default=0.35, metadata={"range": (0.0, 1.0)})
+    text_threshold: float = field(default=0.25, metadata={"range": (0.0, 1.0)})
+    fuse: Literal["max"] = "max"
+    fuse_mode: Literal["binary", "prob"] = "binary"
+    per_class: bool = False
+    max_detections: int = field(default=16, metadata={"range": (1, None)})
+    detector_size: int | None = field(default=None, metadata={"range": (32, None)})
+    batch_size: int = field(default=8, metadata={"range": (1, None)})
+    device: str = "auto"  # auto: CUDA when present, else CPU; or cpu, cuda, cuda:1, ...
+
+
+@dataclass(frozen=True)
+class VariantConfig:
+    """A source seen through a prompt: segment@ and assemble@ run once per variant."""
+
+    source: str
+    prompt: str  # Grounding DINO classes, e.g. "rice. bowl."; must name at least one class
+    cameras: list[str] | None = None  # cameras to segment and assemble; None: every camera
+
+
+@dataclass(frozen=True)
+class RayConfig:
+    """Where and how the models run (not what they compute, so no stage lists these keys).
+
+    `address` null: a local Ray instance, unless RAY_ADDRESS names a running cluster. Each of
+    `actors` actors holds one copy of the model and reserves `cpus_per_actor` CPUs and
+    `num_gpus_per_actor` GPUs; Ray would then run torch on `cpus_per_actor` threads, so the
+    thread count is set explicitly: `threads_per_actor` (null: the node's cores / actors).
+    Episodes are cut into tasks of at most `frames_per_task` frames, which bounds memory.
+    `enabled: false` runs the models in the stage's own process instead (no Ray start-up: small
+    jobs, laptops, tests); the stores are the same bytes either way (same batches, same
+    thread rule: `pipeline.derived.tasks.model_threads`).
+    """
+
+    enabled: bool = True
+    address: str | None = None
+    num_gpus_per_actor: float = field(default=0, metadata={"range": (0.0, None)})
+    actors: int = field(default=1, metadata={"range": (1, 1024)})
+    cpus_per_actor: float = field(default=1.0, metadata={"range": (0.0, 1024.0)})
+    threads_per_actor: int | None = field(default=None, metadata={"range": (1, 1024)})
+    frames_per_task: int = field(default=64, metadata={"range": (1, 100000)})
+
+
+@dataclass(frozen=True)
+class Params:
+    """The whole file: every section, each with its defaults when left out."""
+
+    sources: dict[str, SourceConfig] = field(default_factory=dict)
+    models: ModelsConfig = ModelsConfig()
+    depth: DepthConfig = DepthConfig()
+    segment: SegmentConfig = SegmentConfig()
+    variants: dict[str, VariantConfig] = field(default_factory=dict)
+    ray: RayConfig = RayConfig()
+    experiments: dict[str, ExperimentConfig] = field(default_factory=dict)
