@@ -2,9 +2,7 @@
 # it reads, so DVC re-runs exactly the stages a params change affects: a new prompt re-runs
 # segment@ and assemble@ of its variant, a depth setting every depth@ and assemble@, and `ray.*`
 # (where the models run, not what they compute) nothing. Model folders (`models.dir`) are deps,
-# so replacing the weights re-runs the stages that use them. The code deps (every .py file a
-# stage's script imports) are written by `scripts/stage_deps.py --write`, not by hand;
-# tests/test_stage_deps.py fails when they drift from the code.
+# so replacing the weights re-runs the stages that use them.
 stages:
   import:
     foreach: ${sources}
@@ -13,10 +11,14 @@ stages:
       deps:
         - ${item.path}
         - pipeline/__init__.py
-        - pipeline/config.py
+        - pipeline/config/__init__.py
+        - pipeline/config/experiments.py
+        - pipeline/config/parse.py
+        - pipeline/config/sections.py
+        - pipeline/config/stages.py
+        - pipeline/config/yaml_file.py
         - pipeline/errors.py
         - pipeline/interrupts.py
-        - pipeline/params_yaml.py
         - pipeline/schema.py
         - pipeline/sources/__init__.py
         - pipeline/sources/bag_files.py
@@ -54,7 +56,12 @@ stages:
         - data/imported/${key}.zarr
         - ${models.dir}/depth
         - pipeline/__init__.py
-        - pipeline/config.py
+        - pipeline/config/__init__.py
+        - pipeline/config/experiments.py
+        - pipeline/config/parse.py
+        - pipeline/config/sections.py
+        - pipeline/config/stages.py
+        - pipeline/config/yaml_file.py
         - pipeline/errors.py
         - pipeline/execution/__init__.py
         - pipeline/execution/executors.py
@@ -69,7 +76,6 @@ stages:
         - pipeline/features/models/grounded_sam2.py
         - pipeline/features/models/loading.py
         - pipeline/interrupts.py
-        - pipeline/params_yaml.py
         - pipeline/schema.py
         - pipeline/stages/__init__.py
         - pipeline/stages/common.py
@@ -105,7 +111,12 @@ stages:
         - ${models.dir}/detector
         - ${models.dir}/segmenter
         - pipeline/__init__.py
-        - pipeline/config.py
+        - pipeline/config/__init__.py
+        - pipeline/config/experiments.py
+        - pipeline/config/parse.py
+        - pipeline/config/sections.py
+        - pipeline/config/stages.py
+        - pipeline/config/yaml_file.py
         - pipeline/errors.py
         - pipeline/execution/__init__.py
         - pipeline/execution/executors.py
@@ -120,7 +131,6 @@ stages:
         - pipeline/features/models/grounded_sam2.py
         - pipeline/features/models/loading.py
         - pipeline/interrupts.py
-        - pipeline/params_yaml.py
         - pipeline/schema.py
         - pipeline/stages/__init__.py
         - pipeline/stages/common.py
@@ -159,7 +169,12 @@ stages:
         - data/features/${item.source}/depth.zarr
         - data/features/${key}/mask.zarr
         - pipeline/__init__.py
-        - pipeline/config.py
+        - pipeline/config/__init__.py
+        - pipeline/config/experiments.py
+        - pipeline/config/parse.py
+        - pipeline/config/sections.py
+        - pipeline/config/stages.py
+        - pipeline/config/yaml_file.py
         - pipeline/errors.py
         - pipeline/features/__init__.py
         - pipeline/features/encoder.py
@@ -168,7 +183,6 @@ stages:
         - pipeline/features/models/grounded_sam2.py
         - pipeline/features/models/loading.py
         - pipeline/interrupts.py
-        - pipeline/params_yaml.py
         - pipeline/schema.py
         - pipeline/stages/__init__.py
         - pipeline/stages/assemble.py
@@ -192,7 +206,7 @@ stages:
   # An experiment trains on its variant's dataset. `[rgb]` experiments read the camera of the
   # imported store that dataset was built from (checked to be it); DVC cannot name that store
   # per experiment (no lookup of variants.<variant>.source), so the dataset stands for it.
-  # Only the training keys are listed: editing eval_on or inference_steps never retrains.
+  # Only the variant and the `train` dict are listed: editing `eval` never retrains.
   train:
     foreach: ${experiments}
     do:
@@ -203,13 +217,17 @@ stages:
       deps:
         - data/datasets/${item.variant}.zarr
         - pipeline/__init__.py
-        - pipeline/config.py
+        - pipeline/config/__init__.py
+        - pipeline/config/experiments.py
+        - pipeline/config/parse.py
+        - pipeline/config/sections.py
+        - pipeline/config/stages.py
+        - pipeline/config/yaml_file.py
         - pipeline/errors.py
         - pipeline/features/__init__.py
         - pipeline/features/models/__init__.py
         - pipeline/features/models/loading.py
         - pipeline/interrupts.py
-        - pipeline/params_yaml.py
         - pipeline/schema.py
         - pipeline/stages/__init__.py
         - pipeline/stages/report.py
@@ -237,26 +255,7 @@ stages:
         - trainer/windows.py
       params:
         - experiments.${key}.variant
-        - experiments.${key}.obs
-        - experiments.${key}.camera
-        - experiments.${key}.lowdim
-        - experiments.${key}.horizon
-        - experiments.${key}.n_obs_steps
-        - experiments.${key}.n_action_steps
-        - experiments.${key}.val_ratio
-        - experiments.${key}.seed
-        - experiments.${key}.steps
-        - experiments.${key}.batch_size
-        - experiments.${key}.lr
-        - experiments.${key}.warmup_steps
-        - experiments.${key}.down_dims
-        - experiments.${key}.kernel_size
-        - experiments.${key}.n_groups
-        - experiments.${key}.step_embed_dim
-        - experiments.${key}.image_size
-        - experiments.${key}.crop
-        - experiments.${key}.pool
-        - experiments.${key}.resnet_widths
+        - experiments.${key}.train
       outs:
         - models/${key}
       metrics:
@@ -281,7 +280,12 @@ stages:
         - models/${key}
         - data/datasets
         - pipeline/__init__.py
-        - pipeline/config.py
+        - pipeline/config/__init__.py
+        - pipeline/config/experiments.py
+        - pipeline/config/parse.py
+        - pipeline/config/sections.py
+        - pipeline/config/stages.py
+        - pipeline/config/yaml_file.py
         - pipeline/errors.py
         - pipeline/features/__init__.py
         - pipeline/features/encoder.py
@@ -290,7 +294,6 @@ stages:
         - pipeline/features/models/grounded_sam2.py
         - pipeline/features/models/loading.py
         - pipeline/interrupts.py
-        - pipeline/params_yaml.py
         - pipeline/schema.py
         - pipeline/stages/__init__.py
         - pipeline/stages/report.py
@@ -319,9 +322,8 @@ stages:
         - trainer/train.py
         - trainer/windows.py
       params:
-        - experiments.${key}.eval_on
-        - experiments.${key}.inference_steps
-        - experiments.${key}.eval_windows
+        - experiments.${key}.variant
+        - experiments.${key}.eval
       metrics:
         - metrics/${key}/eval.json:
             cache: false

@@ -16,7 +16,7 @@ from tests.conftest import REPO
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("base", ("pipeline/__init__.py", "pipeline/errors.py", "pipeline/schema.py",
               "pipeline/interrupts.py", "pipeline/prompt.py")),
-    ("config", ("pipeline/config", "pipeline/params_yaml.py", "pipeline/variants.py")),
+    ("config", ("pipeline/config/",)),
     ("store", ("pipeline/store/",)),
     ("sources, samples, features", ("pipeline/sources/", "pipeline/samples/",
                                     "pipeline/features/")),

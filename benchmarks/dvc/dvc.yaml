@@ -15,7 +15,12 @@ stages:
         --workdir ../../data/benchmarks/transfer-${item} --out metrics/transfer-${item}.json
       deps:
         - ../../pipeline/__init__.py
-        - ../../pipeline/config.py
+        - ../../pipeline/config/__init__.py
+        - ../../pipeline/config/experiments.py
+        - ../../pipeline/config/parse.py
+        - ../../pipeline/config/sections.py
+        - ../../pipeline/config/stages.py
+        - ../../pipeline/config/yaml_file.py
         - ../../pipeline/errors.py
         - ../../pipeline/execution/__init__.py
         - ../../pipeline/execution/executors.py
@@ -30,7 +35,6 @@ stages:
         - ../../pipeline/features/models/grounded_sam2.py
         - ../../pipeline/features/models/loading.py
         - ../../pipeline/interrupts.py
-        - ../../pipeline/params_yaml.py
         - ../../pipeline/samples/__init__.py
         - ../../pipeline/samples/hdf5.py
         - ../../pipeline/samples/instances.py

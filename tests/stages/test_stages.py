@@ -22,6 +22,7 @@ from pipeline.config import (
     parse_params,
     segment_stage,
 )
+from pipeline.config.edit import add_variant
 from pipeline.errors import ConfigError, StoreError
 from pipeline.execution import LocalExecutor
 from pipeline.features.encoder import SpatialSemanticEncoder, normalize_depth, stored_mask
@@ -34,7 +35,6 @@ from pipeline.stages.runner import main as stage_main
 from pipeline.stages.segment import STAGE as SEGMENT_STAGE
 from pipeline.stages.segment import build_masks
 from pipeline.store import Store, stats
-from pipeline.variants import add_variant
 from tests.agreement import assert_depth_agrees
 
 CAM = "robot0_eye_in_hand_image"

@@ -1,5 +1,6 @@
 """evaluate@<experiment>: offline action error of a trained policy -> metrics and plots, on
-the training variant's held-out episodes and every episode of each `eval_on` variant."""
+the training variant's held-out episodes and every episode of each `eval_on` variant. Reads
+`experiments.<experiment>.variant` and `.eval`."""
 
 from __future__ import annotations
 

@@ -1,5 +1,6 @@
 """train@<experiment>: an S²-Diffusion policy (or a baseline) on its variant's dataset ->
-models/<experiment>/. Reads the training keys of `experiments.<experiment>`; for `[rgb]` the
+models/<experiment>/. Reads `experiments.<experiment>.variant` and `.train` (what
+`pipeline.config.experiment_keys("train")` names); for `[rgb]` the
 dataset stands for the imported store it was built from, whose camera is read."""
 
 from __future__ import annotations
