@@ -35,7 +35,7 @@ from rosbags.typesys import Stores, get_typestore
 from pipeline import schema
 from pipeline.config import BagSourceConfig
 from pipeline.samples.camera import camera_frames
-from pipeline.sources.rosbag import import_bags
+from pipeline.sources.bags import import_bags
 from pipeline.store import StoreWriter
 
 NS = 1_000_000_000
@@ -144,7 +144,7 @@ def timed(fn: Any, repeat: int) -> float:
 
 def child(bag: Path, out: Path) -> None:
     """Import in a fresh process and print its peak RSS in MB."""
-    import_bags([bag], out, config(30.0), force=True)
+    import_bags(config(30.0), out, inputs=[bag], force=True)
     print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
 
 
@@ -186,7 +186,7 @@ def main() -> None:
                 def run(fps: float = fps, out: Path = out, cache: str = cache) -> None:
                     if cache == "cold":  # a fresh digest cache: every byte is hashed
                         os.environ["S2_CACHE_DIR"] = tempfile.mkdtemp(dir=tmp)
-                    import_bags([long_bag], out, config(fps), force=True)
+                    import_bags(config(fps), out, inputs=[long_bag], force=True)
 
                 imports[fps, cache] = timed(run, args.repeat)
                 print(

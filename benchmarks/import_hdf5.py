@@ -24,6 +24,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from pipeline.config import Hdf5SourceConfig
 from pipeline.samples.hdf5 import write_sample_hdf5
 from pipeline.sources.hdf5 import demo_order, import_hdf5
 
@@ -62,8 +63,9 @@ def peak_rss_mb(src: Path, out: Path) -> float:
     """Peak RSS of an import in a fresh process: VmHWM, the high-water mark of that process's
     own memory (ru_maxrss would carry over this parent's peak through fork and exec)."""
     code = (
-        "import sys; from pipeline.sources.hdf5 import import_hdf5; "
-        "import_hdf5(sys.argv[1], sys.argv[2], force=True); "
+        "import sys; from pipeline.config import Hdf5SourceConfig; "
+        "from pipeline.sources.hdf5 import import_hdf5; "
+        "import_hdf5(Hdf5SourceConfig('hdf5', sys.argv[1]), sys.argv[2], force=True); "
         "print([l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1])"
     )
     res = subprocess.run(
@@ -86,7 +88,7 @@ def time_pair(path: Path, out: Path) -> tuple[float, float, int]:
         best_read = min(best_read, time.perf_counter() - t)
         os.environ["S2_CACHE_DIR"] = cold_cache(out.parent)
         t = time.perf_counter()
-        import_hdf5(path, out, force=True)
+        import_hdf5(Hdf5SourceConfig(kind="hdf5", path=str(path)), out, force=True)
         best_import = min(best_import, time.perf_counter() - t)
     return best_read, best_import, nbytes
 

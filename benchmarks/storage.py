@@ -41,7 +41,8 @@ import numpy as np
 from pipeline import schema
 from pipeline.config import Hdf5SourceConfig, ImageCodec, StorageConfig
 from pipeline.samples.camera import Camera, camera_frames, realistic_episode
-from pipeline.sources.hdf5 import demo_order, import_source
+from pipeline.sources import import_source
+from pipeline.sources.hdf5 import demo_order
 from pipeline.store import Store, StoreWriter
 
 CODECS: tuple[ImageCodec, ...] = ("lz4", "zstd", "jpegxl", "h264")

@@ -47,7 +47,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline.config import ExperimentConfig, parse_params, parse_section
+from pipeline.config import ExperimentConfig, Hdf5SourceConfig, parse_params, parse_section
 from pipeline.errors import S2Error
 from pipeline.samples.instances import INSTANCES, TRAINING_INSTANCES, UNSEEN_INSTANCES
 
@@ -142,7 +142,7 @@ def build_dataset(
         raw, instance=instance, demos=demos, seed=seed, cameras=[CAMERA], size=size.image,
         force=True,
     )  # fmt: skip
-    import_hdf5(raw, imported, force=True)
+    import_hdf5(Hdf5SourceConfig(kind="hdf5", path=str(raw)), imported, force=True)
     models = {"dir": str(models_dir)} if models_dir else {}
     params = parse_params(
         {

@@ -19,6 +19,7 @@ import numpy as np
 
 from pipeline import __version__, interrupts
 from pipeline.cli_storage import add_storage_options, storage_options
+from pipeline.config import Hdf5SourceConfig, parse_section
 from pipeline.samples.instances import INSTANCES, TRAINING_INSTANCES, UNSEEN_INSTANCES
 
 FORCE_HELP = "replace OUT if it is a store s2-pipeline wrote (anything else is refused)"
@@ -108,20 +109,25 @@ def _register_core(groups: Groups) -> None:
     p.set_defaults(func=_cmd_sample_hdf5)
 
 
+def hdf5_config(args: argparse.Namespace) -> Hdf5SourceConfig:
+    """The Hdf5SourceConfig the options describe, validated exactly as a `kind: hdf5` source
+    of params.yaml: one set of ranges and defaults."""
+    section = {
+        "kind": "hdf5",
+        "path": str(args.src),
+        "cameras": args.camera,
+        "lowdim": args.lowdim,
+        "filter_key": args.filter_key,
+        "on_nonfinite": args.on_nonfinite,
+        "storage": storage_options(args),
+    }
+    return parse_section(Hdf5SourceConfig, section, "hdf5 import")
+
+
 def _cmd_import_hdf5(args: argparse.Namespace) -> int:
     from pipeline.sources.hdf5 import import_hdf5
 
-    import_hdf5(
-        args.src,
-        args.out,
-        cameras=args.camera,
-        lowdim=args.lowdim,
-        filter_key=args.filter_key,
-        on_nonfinite=args.on_nonfinite,
-        storage=storage_options(args),
-        force=args.force,
-        progress=True,
-    )
+    import_hdf5(hdf5_config(args), args.out, force=args.force, progress=True)
     print(f"wrote {args.out}")
     return 0
 

@@ -192,10 +192,10 @@ def config_from_args(args: argparse.Namespace) -> BagSourceConfig:
 
 
 def _cmd_import(args: argparse.Namespace) -> int:
-    from pipeline.sources.rosbag import import_bags
+    from pipeline.sources.bags import import_bags
 
     report = import_bags(
-        args.paths, args.out, config_from_args(args), force=args.force, progress=True
+        config_from_args(args), args.out, inputs=args.paths, force=args.force, progress=True
     )
     for e in report.episodes:
         print(f"  {e.name}: {e.frames} frames, {e.dropped} dropped, {e.clock} clock")
@@ -207,7 +207,7 @@ def _cmd_import(args: argparse.Namespace) -> int:
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
-    from pipeline.sources.rosbag import bag_info
+    from pipeline.sources.bags import bag_info
 
     infos = bag_info(args.paths)
     if args.json:

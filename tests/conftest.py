@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from pipeline.cli import main
+from pipeline.config import Hdf5SourceConfig, parse_section
 from pipeline.models.tiny import write_tiny_models
 from pipeline.samples.hdf5 import write_sample_hdf5
 
@@ -181,3 +182,11 @@ def pytest_terminal_summary(terminalreporter: Any) -> None:
         terminalreporter.write_line(line)
     for failure in FAILURES[:20]:
         terminalreporter.write_line(f"FAILED {failure}")
+
+
+def hdf5_source(src: str | Path, **keys: Any) -> Hdf5SourceConfig:
+    """A `kind: hdf5` source section for `src`, validated as params.yaml's and `s2 import hdf5`'s
+    are; `keys` are the section's other keys (cameras, lowdim, filter_key, ...)."""
+    return parse_section(
+        Hdf5SourceConfig, {"kind": "hdf5", "path": str(src), **keys}, "hdf5 import"
+    )

@@ -87,7 +87,7 @@ def rewrite_bag(src: str, fmt: str, dst: str) -> dict[str, Any]:
     from rosbags.rosbag2 import Writer as Writer2
     from rosbags.typesys import Stores, get_typestore
 
-    from pipeline.sources.bag_files import Stager, find_bags
+    from pipeline.sources.bags.files import Stager, find_bags
 
     ros1 = fmt == "ros1"
     store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)

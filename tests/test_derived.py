@@ -34,6 +34,7 @@ from pipeline.sources.hdf5 import import_hdf5
 from pipeline.store import Store
 from pipeline.variants import add_variant
 from tests.agreement import assert_depth_agrees
+from tests.conftest import hdf5_source
 
 CAM = "robot0_eye_in_hand_image"
 LOCAL = LocalExecutor()
@@ -55,7 +56,8 @@ def imported(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("derived")
     write_sample_hdf5(root / "rice.hdf5", instance="rice", demos=2, seed=5, frames=7)
     import_hdf5(
-        root / "rice.hdf5", root / "rice.zarr", cameras=[CAM, "robot0_agentview_left_image"]
+        hdf5_source(root / "rice.hdf5", cameras=[CAM, "robot0_agentview_left_image"]),
+        root / "rice.zarr",
     )
     return root / "rice.zarr"
 
@@ -134,7 +136,7 @@ def test_model_stores_do_not_depend_on_how_episodes_are_cut_into_tasks(
     write_sample_hdf5(
         tmp_path / "r.hdf5", demos=2, seed=4, frames=7, cameras=["robot0_eye_in_hand"], size=48
     )
-    import_hdf5(tmp_path / "r.hdf5", tmp_path / "r.zarr")
+    import_hdf5(hdf5_source(tmp_path / "r.hdf5"), tmp_path / "r.zarr")
     arrays: list[dict[str, np.ndarray]] = []
     for per_task in (1, 3, 64):  # items of 2, 2 and 7 frames: batches [0,2) [2,4) [4,6) [6,7)
         params = _params(
@@ -188,7 +190,7 @@ def test_assemble_refuses_stores_of_another_recording(
     built: dict[str, Path], tmp_path: Path, tiny: Path
 ) -> None:
     write_sample_hdf5(tmp_path / "other.hdf5", instance="cereal", demos=2, seed=9, frames=7)
-    import_hdf5(tmp_path / "other.hdf5", tmp_path / "other.zarr", cameras=[CAM])
+    import_hdf5(hdf5_source(tmp_path / "other.hdf5", cameras=[CAM]), tmp_path / "other.zarr")
     cfg = AssembleStage("rice", "rice. bowl.", None)
     with pytest.raises(StoreError, match="built from a recording with sha256"):
         build_dataset(cfg, tmp_path / "other.zarr", built["depth"], built["mask"], tmp_path / "o")
@@ -263,7 +265,7 @@ def test_bad_variants_are_one_line_exit_2_and_nothing_written(
 
 def test_a_source_without_camera_is_refused(tmp_path: Path, tiny: Path, capsys) -> None:
     write_sample_hdf5(tmp_path / "r.hdf5", demos=1, frames=4)
-    import_hdf5(tmp_path / "r.hdf5", tmp_path / "lowdim.zarr", cameras=[])
+    import_hdf5(hdf5_source(tmp_path / "r.hdf5", cameras=[]), tmp_path / "lowdim.zarr")
     text = (
         f"models: {{dir: {tiny}}}\nray: {{enabled: false}}\nsources: {{s: {{kind: hdf5, path: r}}}}"
     )

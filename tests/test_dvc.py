@@ -16,7 +16,7 @@ from pipeline.samples.bags import write_sample_bags
 from pipeline.samples.hdf5 import write_sample_hdf5
 from pipeline.sources.hdf5 import import_hdf5
 from pipeline.store import Store
-from tests.conftest import REPO
+from tests.conftest import REPO, hdf5_source
 
 
 def _run(repo: Path, *args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
@@ -63,9 +63,11 @@ def test_repro_imports_then_does_nothing(dvc_repo: Path, tmp_path: Path) -> None
     # The stage's store equals a direct import of the same file with the same selection.
     ref = tmp_path / "ref.zarr"
     import_hdf5(
-        dvc_repo / "data/raw/scoop_rice.hdf5",
+        hdf5_source(
+            dvc_repo / "data/raw/scoop_rice.hdf5",
+            cameras=["robot0_eye_in_hand_image", "robot0_agentview_left_image"],
+        ),
         ref,
-        cameras=["robot0_eye_in_hand_image", "robot0_agentview_left_image"],
     )
     for key in ("robot0_eye_in_hand_image", "action", "robot0_eef_pos"):
         np.testing.assert_array_equal(store.array(key)[:], Store(ref).array(key)[:])

@@ -26,7 +26,7 @@ from pipeline.run_stage import main as stage_main
 from pipeline.samples.hdf5 import write_sample_hdf5
 from pipeline.sources.hdf5 import import_hdf5
 from pipeline.store import Store
-from tests.conftest import write_robomimic
+from tests.conftest import hdf5_source, write_robomimic
 
 CAM = "robot0_agentview_left_image"
 SEG = "robot0_agentview_left_segmentation_class"
@@ -52,7 +52,7 @@ def _params(tiny: Path | None, method: str, **sections: Any) -> Params:
 def imported(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("gt")
     write_sample_hdf5(root / "rice.hdf5", instance="rice", demos=3, seed=4, frames=9, size=48)
-    import_hdf5(root / "rice.hdf5", root / "rice.zarr")
+    import_hdf5(hdf5_source(root / "rice.hdf5"), root / "rice.zarr")
     return root / "rice.zarr"
 
 
@@ -192,7 +192,7 @@ def test_robosuite_style_file_instance_segmentation(tmp_path: Path) -> None:
         {"demo_1": demo},
         env_args={"env_name": "Lift", "segmentation_classes": {"instance": names}},
     )
-    import_hdf5(src, tmp_path / "rs.zarr")
+    import_hdf5(hdf5_source(src), tmp_path / "rs.zarr")
     data = parse_params(
         {
             "sources": {"rs": {"kind": "hdf5", "path": str(src)}},
@@ -227,7 +227,10 @@ def test_refusals_name_the_fix(imported: Path, tmp_path: Path) -> None:
     assert "no class for (its classes: table, rice, bowl, spoon)" in str(err.value)
     assert not (tmp_path / "m.zarr").exists()
     # An import without the ground truth (a low-dim selection that leaves it out).
-    import_hdf5(imported.parent / "rice.hdf5", tmp_path / "bare.zarr", lowdim=["robot0_eef_pos"])
+    import_hdf5(
+        hdf5_source(imported.parent / "rice.hdf5", lowdim=["robot0_eef_pos"]),
+        tmp_path / "bare.zarr",
+    )
     with pytest.raises(StoreError, match="no ground-truth depth data/robot0_agentview_left_depth"):
         build_depth(depth_stage(params), tmp_path / "bare.zarr", tmp_path / "d.zarr")
     with pytest.raises(StoreError, match="a `lowdim` list must name it"):
@@ -239,7 +242,7 @@ def test_refusals_name_the_fix(imported: Path, tmp_path: Path) -> None:
             "actions": f["data/demo_1/actions"][()],
         }
     src = write_robomimic(tmp_path / "nonames.hdf5", {"demo_1": demo}, env_args={"type": 1})
-    import_hdf5(src, tmp_path / "nonames.zarr")
+    import_hdf5(hdf5_source(src), tmp_path / "nonames.zarr")
     with pytest.raises(StoreError, match="env_args name no 'class' classes"):
         build_masks(segment_stage(params, "v"), tmp_path / "nonames.zarr", tmp_path / "m.zarr")
 

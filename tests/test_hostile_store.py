@@ -21,8 +21,9 @@ import pytest
 import zarr
 
 from pipeline.sources.hdf5 import import_hdf5
+from tests.conftest import hdf5_source
 from tests.fuzz import Pool, Tally, call_job, cli_job, cut, flip, verdict
-from tests.test_hostile_hdf5 import _base
+from tests.sources.test_hostile_hdf5 import _base
 
 
 def _json_edit(rel: str, edit: Callable[[dict[str, Any]], None]) -> Callable[[Path], None]:
@@ -123,7 +124,7 @@ EDITS: dict[str, Callable[[Path], None]] = {
 def _store(tmp: Path) -> Path:
     src = _base(tmp / "base.hdf5", compression=None)
     out = tmp / "base.zarr"
-    import_hdf5(src, out)
+    import_hdf5(hdf5_source(src), out)
     return out
 
 

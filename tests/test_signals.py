@@ -203,20 +203,20 @@ def test_ctrl_c_swallowed_by_a_finaliser_still_stops_the_import(
 ) -> None:
     """A signal that arrives inside a __del__ is printed and swallowed by Python; the import
     must stop anyway (before, it printed a traceback and finished with exit 0)."""
-    from pipeline.sources import hdf5
+    from pipeline.sources.hdf5 import importer
 
     class Finaliser:
         def __del__(self) -> None:
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(0.01)  # the handler runs here, inside __del__
 
-    original = hdf5._write_demo
+    original = importer._write_demo
 
     def write_demo(*args: object, **kwargs: object) -> None:
         Finaliser()  # dropped at once
         original(*args, **kwargs)  # type: ignore[arg-type]
 
-    monkeypatch.setattr(hdf5, "_write_demo", write_demo)
+    monkeypatch.setattr(importer, "_write_demo", write_demo)
     out = tmp_path / "out.zarr"
     rc, _, err = run_cli("import", "hdf5", sample_h5, out)
     assert rc == 130 and err.strip().endswith("s2: interrupted (SIGINT); no partial output is left")

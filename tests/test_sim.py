@@ -17,6 +17,7 @@ from pipeline.derived.chain import build_variant
 from pipeline.samples.hdf5 import write_sample_hdf5
 from pipeline.sources.hdf5 import import_hdf5
 from pipeline.store import Store
+from tests.conftest import hdf5_source
 from trainer.data import load_experiment
 from trainer.policy import S2Policy
 from trainer.sim import Observer, ScoopEnv, instance_prompt, rollouts
@@ -31,7 +32,7 @@ def gt_dataset(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """Four expert demos of rice (episodes 0..3), one camera at 40 px, ground-truth features."""
     root = tmp_path_factory.mktemp("sim")
     write_sample_hdf5(root / "rice.hdf5", demos=4, seed=0, cameras=[CAM], size=SIZE)
-    import_hdf5(root / "rice.hdf5", root / "rice.zarr")
+    import_hdf5(hdf5_source(root / "rice.hdf5"), root / "rice.zarr")
     params = parse_params(
         {
             "sources": {"rice": {"kind": "hdf5", "path": "x"}},
@@ -131,7 +132,7 @@ def test_a_policy_on_model_built_features_sees_its_models_in_closed_loop(
     the channels equal the dataset's rows bit for bit (one frame per batch, one thread)."""
     torch.set_num_threads(1)
     write_sample_hdf5(tmp_path / "rice.hdf5", demos=2, seed=0, frames=10, cameras=[CAM], size=SIZE)
-    import_hdf5(tmp_path / "rice.hdf5", tmp_path / "rice.zarr")
+    import_hdf5(hdf5_source(tmp_path / "rice.hdf5"), tmp_path / "rice.zarr")
     params = parse_params(
         {
             "models": {"dir": str(tiny)},

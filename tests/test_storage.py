@@ -18,7 +18,7 @@ from pipeline.config import Hdf5SourceConfig, StorageConfig, parse_section
 from pipeline.errors import ConfigError
 from pipeline.samples.camera import realistic_episode
 from pipeline.samples.hdf5 import write_sample_hdf5
-from pipeline.sources.hdf5 import import_source
+from pipeline.sources import import_source
 from pipeline.store import Store, StoreWriter, write_parts
 
 CODECS = ("lz4", "zstd", "jpegxl", "h264")

@@ -1,8 +1,9 @@
-"""Importers: one per source kind, each the only user of its format's library.
+"""Importers: one package per source kind, each the only user of its format's library.
 
-Every importer module has the same entry point, `import_source(cfg, out, *, inputs, force,
-progress) -> report`: the source's config section (validated by `pipeline.config`), its inputs
-(default: `cfg.path`), the output store. `import_source` here picks the module by `cfg.kind`,
+Every importer has the same shape, `import_<kind>(cfg, out, *, inputs, force, progress) ->
+report`: the source's config section (validated by `pipeline.config`), its inputs (default:
+`cfg.path`), the output store (`pipeline.sources.hdf5.import_hdf5`,
+`pipeline.sources.bags.import_bags`). `import_source` here picks the importer by `cfg.kind`,
 so the `s2 import` commands and the `import@<source>` stage run the same code.
 """
 
@@ -15,7 +16,11 @@ from typing import Protocol
 
 from pipeline.config import SourceConfig
 
-IMPORTERS = {"hdf5": "pipeline.sources.hdf5", "bags": "pipeline.sources.rosbag"}
+# kind -> (package, function); imported on use, so h5py / rosbags load only when needed
+IMPORTERS = {
+    "hdf5": ("pipeline.sources.hdf5", "import_hdf5"),
+    "bags": ("pipeline.sources.bags", "import_bags"),
+}
 
 
 class ImportReport(Protocol):
@@ -34,8 +39,7 @@ def import_source(
     progress: bool = False,
 ) -> ImportReport:
     """Import one source into an imported store at `out`, with the importer of its kind."""
-    module = importlib.import_module(IMPORTERS[cfg.kind])  # lazy: h5py / rosbags load on use
-    report: ImportReport = module.import_source(
-        cfg, out, inputs=inputs, force=force, progress=progress
-    )
+    package, name = IMPORTERS[cfg.kind]
+    importer = getattr(importlib.import_module(package), name)
+    report: ImportReport = importer(cfg, out, inputs=inputs, force=force, progress=progress)
     return report

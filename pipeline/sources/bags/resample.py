@@ -1,8 +1,8 @@
 """Resampling interleaved, timestamped streams onto one fixed-rate grid.
 
-Split from rosbag.py because the alignment rule (latest sample at or before each grid time, no
-look-ahead, a tolerance that makes gaps, bounded memory) is the subtle part of a bag import and
-is pure Python: it knows nothing of bags or messages and is tested on its own.
+Kept apart from the reading of bags because the alignment rule (latest sample at or before each
+grid time, no look-ahead, a tolerance that makes gaps, bounded memory) is the subtle part of a
+bag import and is pure Python: it knows nothing of bags or messages and is tested on its own.
 """
 
 from __future__ import annotations

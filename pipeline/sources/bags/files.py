@@ -1,9 +1,9 @@
 """Finding bags in paths and staging their storage files; knows files, not messages.
 
-Split from rosbag.py so that what counts as a bag (a ROS1 `.bag` file, a ROS2 bag folder, a bare
-`.db3` / `.mcap` file), the episodes' natural order and the copies rosbags needs (zstd `file`
-compression undone, a SQLite `-wal` merged) can be read and tested without rosbags: this module
-uses only the standard library, PyYAML and zstd.
+Kept apart from the reading of bags (`reading.py`) so that what counts as a bag (a ROS1 `.bag`
+file, a ROS2 bag folder, a bare `.db3` / `.mcap` file), the episodes' natural order and the
+copies rosbags needs (zstd `file` compression undone, a SQLite `-wal` merged) can be read and
+tested without rosbags: this module uses only the standard library, PyYAML and zstd.
 """
 
 from __future__ import annotations

@@ -25,7 +25,7 @@ import pytest
 import zarr
 
 from tests.fuzz import Pool, Tally, call_job, cli_job, flip, verdict
-from tests.test_rosbag import (
+from tests.sources.bag_helpers import (
     ACTION,
     IMAGE,
     NS,
