@@ -21,13 +21,25 @@ stages:
         - pipeline/interrupts.py
         - pipeline/schema.py
         - pipeline/sources/__init__.py
-        - pipeline/sources/bag_files.py
+        - pipeline/sources/bags/__init__.py
+        - pipeline/sources/bags/clocks.py
+        - pipeline/sources/bags/episode.py
+        - pipeline/sources/bags/fields.py
+        - pipeline/sources/bags/files.py
+        - pipeline/sources/bags/frames.py
+        - pipeline/sources/bags/images.py
+        - pipeline/sources/bags/importer.py
+        - pipeline/sources/bags/info.py
+        - pipeline/sources/bags/reading.py
+        - pipeline/sources/bags/resample.py
+        - pipeline/sources/bags/streams.py
         - pipeline/sources/digest.py
-        - pipeline/sources/hdf5.py
-        - pipeline/sources/hdf5_access.py
+        - pipeline/sources/hdf5/__init__.py
+        - pipeline/sources/hdf5/access.py
+        - pipeline/sources/hdf5/importer.py
+        - pipeline/sources/hdf5/layout.py
+        - pipeline/sources/hdf5/plan.py
         - pipeline/sources/nonfinite.py
-        - pipeline/sources/resample.py
-        - pipeline/sources/rosbag.py
         - pipeline/stages/__init__.py
         - pipeline/stages/importing.py
         - pipeline/stages/report.py

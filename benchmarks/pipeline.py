@@ -10,7 +10,7 @@ SAM2.1 hiera-tiny with a square input side of --sam-side px (1024). Sources are 
 texture and per-frame sensor noise), --episodes episodes, imported as `s2 import` does.
 
 Side by side in one run, alternating and keeping the best of --repeat:
-1. depth@ on Ray: `pipeline.derived.depth.build_depth` with the default executor (a local Ray
+1. depth@ on Ray: `pipeline.stages.depth.build_depth` with the default executor (a local Ray
    instance started and shut down inside the timed region) against a bare loop of
    `DepthAnything.predict` on the same uint8 frames, pre-loaded, in the same batches (batch_size
    frames, never across an episode), on the actor's torch thread count. Whole stage: Ray
@@ -653,7 +653,10 @@ def bench_dvc(repo: Path, bare: Bare, rounds: int) -> DvcResult:
 
 def fixed_costs(models: Path, segment: Pair, noop: float) -> dict[str, float]:
     """What every segment@ run pays besides its model time, measured apart, for scale."""
-    code = "import torch, transformers, ray.data, pipeline.derived.segment, pipeline.distributed"
+    code = (
+        "import torch, transformers, ray.data, pipeline.stages.segment, "
+        "pipeline.execution.ray_executor"
+    )
     weights = [models / r for r in ("detector", "segmenter")]
     return {
         "a stage process's imports (torch, transformers, ray, pipeline), best of 2": min(

@@ -11,9 +11,9 @@ observations of every episode still running as one batch, so a 50-episode evalua
 about as many network calls as one episode; each episode then executes its `n_action_steps`
 actions, stopping early on success. Observations are made exactly as the training data was:
 RGB frames for an RGB policy; otherwise the mask and depth channels from the scene's ground
-truth through `pipeline.ground_truth.GroundTruthEncoder` (the ground-truth stages' own code), or
-for a policy trained on model-built features, its models on the rendered frames, with the
-prompt naming this instance's granules, quantised as the stores keep them.
+truth through `pipeline.features.ground_truth.GroundTruthEncoder` (the ground-truth stages'
+own code), or for a policy trained on model-built features, its models on the rendered frames,
+with the prompt naming this instance's granules, quantised as the stores keep them.
 Results are deterministic for a given policy, seeds and instance.
 """
 

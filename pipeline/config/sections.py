@@ -119,7 +119,7 @@ class DepthConfig:
     Normalisation is a robust min-max: the `low`/`high` quantiles of a frame (or of an episode)
     map to 0 and 1, values beyond them are clipped; `low: 0, high: 1` is plain min-max.
     `method: ground_truth` takes the disparity from the source's own depth maps instead (a
-    simulator's `<camera>_depth`, see `pipeline.ground_truth`), normalised the same way.
+    simulator's `<camera>_depth`, see `pipeline.features.ground_truth`), normalised the same way.
     """
 
     method: FeatureMethod = "models"
@@ -139,7 +139,7 @@ class SegmentConfig:
     highest-scoring boxes per frame are kept (and stored, padded to that K).
     `detector_size` is Grounding DINO's shortest image edge (None: the processor's, 800).
     `method: ground_truth` takes the prompt classes' pixels from the source's own segmentation
-    (a simulator's `<camera>_segmentation_<kind>`, see `pipeline.ground_truth`) instead of
+    (a simulator's `<camera>_segmentation_<kind>`, see `pipeline.features.ground_truth`) instead of
     running the models; the thresholds and `fuse_mode` then do not apply.
     """
 

@@ -12,7 +12,7 @@ spatial-semantic observation needs no Grounded-SAM2 and no Depth-Anything-V2:
   the same robust normalisation into [0, 1] as the model's relative disparity (`depth.*`).
 
 `GroundTruthEncoder` does both for a set of class names; the ground-truth stages
-(`pipeline.derived.ground_truth`) and the closed-loop simulator (`trainer.sim`) both call it,
+(`pipeline.stages.ground_truth`) and the closed-loop simulator (`trainer.sim`) both call it,
 so a policy sees in closed loop exactly what its dataset held. Prompt classes are matched to
 class names case-insensitively; a prompt class the segmentation does not have is an error
 (a model would find nothing; ground truth knows the name is wrong).

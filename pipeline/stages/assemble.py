@@ -3,10 +3,10 @@
 `data/<camera>_spatial_semantic` (T, 2, H, W) float16: channel 0 the mask z_f, channel 1 the
 depth z_d, both in [0, 1] (`schema.CHANNELS`); every low-dim array and the actions of the
 imported store as they are; episode names, instructions and filter keys; per-episode
-normalisation statistics of actions and low-dim (`pipeline.stats`); and the provenance of every
-input (the recording's sha256, the prompt and thresholds, each model with its weight hash). RGB
-stays in the imported store: the RGB baseline trains from there. A teammate can train from this
-one store without the others.
+normalisation statistics of actions and low-dim (`pipeline.store.stats`); and the provenance of
+every input (the recording's sha256, the prompt and thresholds, each model with its weight
+hash). RGB stays in the imported store: the RGB baseline trains from there. A teammate can
+train from this one store without the others.
 """
 
 from __future__ import annotations

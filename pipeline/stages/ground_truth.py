@@ -3,8 +3,8 @@
 A source that carries its own depth and segmentation (a simulator renders them: robosuite's
 `<camera>_depth` and `<camera>_segmentation_<kind>` observations, the sample scene's) gets its
 depth and mask stores from those arrays instead of from Depth-Anything-V2 and Grounded-SAM2
-(`pipeline.ground_truth` does the per-frame work). The stores have exactly the layout of the
-model-built ones (`schema.depth_key`, `mask_key`, `detection_keys`, `per_class_key`), so the
+(`pipeline.features.ground_truth` does the per-frame work). The stores have exactly the layout of
+the model-built ones (`schema.depth_key`, `mask_key`, `detection_keys`, `per_class_key`), so the
 same assemble@ and trainer run on both; they are an upper bound for the models, and what makes
 the category-transfer benchmark run without weights.
 

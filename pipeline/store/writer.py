@@ -171,7 +171,7 @@ class _ArrayWriter:
 class StoreWriter:
     """Write one store of a kind; use as a context manager and call `commit` at the end.
 
-    The output is claimed first (`pipeline.outputs`: the input, --force and lock rules), so a
+    The output is claimed first (`pipeline.store.outputs`: the input, --force and lock rules), so a
     writer that cannot write leaves nothing behind, not even an empty partial folder.
     """
 
@@ -184,7 +184,9 @@ class StoreWriter:
         inputs: Sequence[str | Path] = (),
         storage: StorageConfig | None = None,
     ) -> None:
-        self.storage = storage or StorageConfig()  # how camera frames are coded (pipeline.storage)
+        self.storage = (
+            storage or StorageConfig()
+        )  # how camera frames are coded (pipeline.store.codecs)
         if kind not in schema.KINDS:
             raise ValueError(f"unknown store kind {kind!r}")
         self.path = Path(path)
