@@ -19,6 +19,7 @@ stages:
         - pipeline/config/yaml_file.py
         - pipeline/errors.py
         - pipeline/interrupts.py
+        - pipeline/prompt.py
         - pipeline/schema.py
         - pipeline/sources/__init__.py
         - pipeline/sources/bags/__init__.py
@@ -88,6 +89,7 @@ stages:
         - pipeline/features/models/grounded_sam2.py
         - pipeline/features/models/loading.py
         - pipeline/interrupts.py
+        - pipeline/prompt.py
         - pipeline/schema.py
         - pipeline/stages/__init__.py
         - pipeline/stages/common.py
@@ -143,6 +145,7 @@ stages:
         - pipeline/features/models/grounded_sam2.py
         - pipeline/features/models/loading.py
         - pipeline/interrupts.py
+        - pipeline/prompt.py
         - pipeline/schema.py
         - pipeline/stages/__init__.py
         - pipeline/stages/common.py
@@ -188,13 +191,8 @@ stages:
         - pipeline/config/stages.py
         - pipeline/config/yaml_file.py
         - pipeline/errors.py
-        - pipeline/features/__init__.py
-        - pipeline/features/encoder.py
-        - pipeline/features/models/__init__.py
-        - pipeline/features/models/depth.py
-        - pipeline/features/models/grounded_sam2.py
-        - pipeline/features/models/loading.py
         - pipeline/interrupts.py
+        - pipeline/prompt.py
         - pipeline/schema.py
         - pipeline/stages/__init__.py
         - pipeline/stages/assemble.py
@@ -240,6 +238,7 @@ stages:
         - pipeline/features/models/__init__.py
         - pipeline/features/models/loading.py
         - pipeline/interrupts.py
+        - pipeline/prompt.py
         - pipeline/schema.py
         - pipeline/stages/__init__.py
         - pipeline/stages/report.py
@@ -306,6 +305,7 @@ stages:
         - pipeline/features/models/grounded_sam2.py
         - pipeline/features/models/loading.py
         - pipeline/interrupts.py
+        - pipeline/prompt.py
         - pipeline/schema.py
         - pipeline/stages/__init__.py
         - pipeline/stages/report.py

@@ -27,9 +27,10 @@ import torch
 
 from pipeline.config import DepthConfig, ModelsConfig, SegmentConfig
 from pipeline.features.encoder import SpatialSemanticEncoder
-from pipeline.features.models.grounded_sam2 import frames_nchw, normalize_prompt
+from pipeline.features.models.grounded_sam2 import frames_nchw
 from pipeline.features.models.loading import SMOKE_MARKER
 from pipeline.features.models.tiny import marker, save_depth, save_detector, save_segmenter
+from pipeline.prompt import Prompt
 
 PROMPT = "rice. bowl."
 
@@ -112,13 +113,13 @@ def main() -> None:
     enc.depth(frames[:1])
 
     # Inputs of the bare passes, prepared outside the timed region.
-    prompt = normalize_prompt(PROMPT)
+    prompt = Prompt.parse(PROMPT)
     batches = [frames[s : s + args.batch] for s in range(0, len(frames), args.batch)]
     dino_in = [
         {
             k: v.to(dino.device)
             for k, v in dino.processor(
-                images=list(b), text=[prompt] * len(b), return_tensors="pt"
+                images=list(b), text=[prompt.text] * len(b), return_tensors="pt"
             ).items()
         }
         for b in batches

@@ -72,9 +72,10 @@ from pipeline.config import (
 from pipeline.execution import Executor, Result, Task, WorkItem
 from pipeline.execution.ray_executor import RayExecutor
 from pipeline.features.models.depth import DepthAnything
-from pipeline.features.models.grounded_sam2 import GroundingDino, Sam2, normalize_prompt
+from pipeline.features.models.grounded_sam2 import GroundingDino, Sam2
 from pipeline.features.models.loading import ROLES, SMOKE_MARKER, resolve, weights_sha256
 from pipeline.features.models.tiny import marker, save_depth, save_detector, save_segmenter
+from pipeline.prompt import Prompt
 from pipeline.samples.camera import Camera
 from pipeline.samples.hdf5 import write_sample_hdf5
 from pipeline.sources import import_source
@@ -367,7 +368,7 @@ class BareSegment:
         mc = ModelsConfig(dir=str(models))
         self.dino = GroundingDino(resolve(mc, "detector"), CPU, cfg.detector_size)
         self.sam = Sam2(resolve(mc, "segmenter"), CPU)
-        self.prompt = normalize_prompt(PROMPT)
+        self.prompt = Prompt.parse(PROMPT)
 
     def __call__(self, batches: list[np.ndarray]) -> None:
         c = self.cfg

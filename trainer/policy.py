@@ -32,7 +32,6 @@ from pipeline.config import (
     ModelRef,
     ModelsConfig,
     SegmentConfig,
-    check_prompt,
     parse_section,
 )
 from pipeline.features.encoder import (
@@ -42,6 +41,7 @@ from pipeline.features.encoder import (
     stored_mask,
 )
 from pipeline.features.models.loading import ROLES, Role, resolve_device
+from pipeline.prompt import Prompt
 from trainer.checkpoint import CheckpointError, checkpoint_path, load_checkpoint
 from trainer.episodes import resize_frames
 from trainer.model import ModelSpec, PolicyNet, sample_actions
@@ -110,7 +110,7 @@ class S2Policy:
         self.generator = torch.Generator().manual_seed(seed)
         self.latency = Latency(0.0, 0.0)
         self.encoder: SpatialSemanticEncoder | None = None
-        self.prompt: str | None = None
+        self.prompt: Prompt | None = None
         if int(state["step"]) < int(self.config["steps"]):
             log.warning(
                 "%s: an unfinished run (step %s of %s)", source, state["step"], self.config["steps"]
@@ -148,7 +148,7 @@ class S2Policy:
         seg = segment or parse_section(
             SegmentConfig, feats.get("segment") or {}, f"{source}: segment"
         )
-        self.prompt = check_prompt(prompt or feats.get("prompt"), f"{source}: prompt")
+        self.prompt = Prompt.parse(prompt or feats.get("prompt"), f"{source}: prompt")
         self.encoder = SpatialSemanticEncoder(models or recorded_models(feats), seg, depth)
         if check_weights:
             self._check_weights(source, feats.get("models") or {})
@@ -190,14 +190,14 @@ class S2Policy:
         a simulator names each instance's granules)."""
         if self.encoder is None or self.prompt is None:
             raise RuntimeError("this S2Policy was loaded with features=False")
-        prompt = check_prompt(prompt, "prompt") if prompt else self.prompt
+        parsed = Prompt.parse(prompt) if prompt else self.prompt
         if self.obs == ["mask", "depth"]:
-            return self.encoder.observation(frames, prompt)
+            return self.encoder.observation(frames, parsed)
         # One channel: compute only it, quantised as the stores do.
         mask = np.zeros(frames.shape[:3], np.uint8)
         depth = np.zeros(frames.shape[:3], np.float16)
         if "mask" in self.obs:
-            mask = stored_mask(self.encoder.masks(frames, prompt).mask)
+            mask = stored_mask(self.encoder.masks(frames, parsed).mask)
         else:
             depth = stored_depth(self.encoder.depth(frames))
         return spatial_semantic(mask, depth)[:, [0 if self.obs == ["mask"] else 1]]

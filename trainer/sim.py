@@ -28,8 +28,8 @@ from tqdm import tqdm
 
 from pipeline import schema
 from pipeline.config import DepthConfig, SegmentConfig, parse_section
-from pipeline.features.encoder import normalize_prompt, prompt_classes
 from pipeline.features.ground_truth import GroundTruthEncoder
+from pipeline.prompt import Prompt
 from pipeline.samples import scene
 from trainer.policy import S2Policy
 
@@ -104,9 +104,9 @@ def instance_prompt(instance: str, prompt: str) -> str:
     granules = {scene.instance(n).granule.name for n in scene.INSTANCES}
     classes = [
         scene.instance(instance).granule.name if c in granules else c
-        for c in prompt_classes(prompt)
+        for c in Prompt.parse(prompt).classes
     ]
-    return normalize_prompt(classes)
+    return Prompt.parse(classes).text
 
 
 class Observer:

@@ -30,6 +30,7 @@ from pipeline.config.experiments import (
 from pipeline.config.sections import Params
 from pipeline.config.yaml_file import load_yaml
 from pipeline.errors import ConfigError, os_error_message
+from pipeline.prompt import Prompt
 
 T = TypeVar("T")
 NAME_RE = re.compile(r"[a-z0-9][a-z0-9_-]*")
@@ -55,9 +56,10 @@ def check_name(name: str, what: str) -> str:
 
 
 def check_prompt(prompt: Any, where: str) -> str:
-    """A prompt names classes separated by '.': `"rice. bowl."`; at least one class."""
-    if not isinstance(prompt, str) or not [p for p in prompt.split(".") if p.strip()]:
+    """A prompt as params.yaml holds it (a string), checked by the one rule (`Prompt.parse`)."""
+    if not isinstance(prompt, str):
         raise ConfigError(f"{where} is {short(prompt)}; it must name a class, e.g. 'rice. bowl.'")
+    Prompt.parse(prompt, where)
     return prompt
 
 

@@ -23,8 +23,6 @@ from pipeline.features.models.grounded_sam2 import (
     Detections,
     GroundingDino,
     Sam2,
-    normalize_prompt,
-    prompt_classes,
 )
 from pipeline.features.models.loading import (
     ResolvedModel,
@@ -33,16 +31,16 @@ from pipeline.features.models.loading import (
     resolve_device,
     weights_sha256,
 )
+from pipeline.prompt import Prompt
 
 log = logging.getLogger(__name__)
+PromptLike = Prompt | str | Sequence[str]  # parsed once, by `Prompt.parse`
 
 __all__ = [
     "MaskResult",
     "SpatialSemanticEncoder",
     "fuse_masks",
     "normalize_depth",
-    "normalize_prompt",
-    "prompt_classes",
 ]
 
 SMOKE_WARNING = (
@@ -231,13 +229,13 @@ class SpatialSemanticEncoder:
     # -- features -----------------------------------------------------------------------------
 
     def masks(
-        self, frames: np.ndarray, prompt: str | Sequence[str], *, keep_box_masks: bool = False
+        self, frames: np.ndarray, prompt: PromptLike, *, keep_box_masks: bool = False
     ) -> MaskResult:
         """Grounded-SAM2 on (N,H,W,3) uint8 frames, in batches of `segment.batch_size`."""
         frames = _as_frames(frames)
         cfg = self.segment_config
-        text = normalize_prompt(prompt)
-        classes = prompt_classes(prompt)
+        parsed = Prompt.parse(prompt)
+        classes = list(parsed.classes)
         n, h, w = frames.shape[:3]
         k = cfg.max_detections
         fused = np.zeros((n, h, w), np.float32)
@@ -251,7 +249,7 @@ class SpatialSemanticEncoder:
         for start in range(0, n, cfg.batch_size):
             batch = frames[start : start + cfg.batch_size]
             dets = self.detector.detect(
-                batch, text, cfg.box_threshold, cfg.text_threshold, cfg.max_detections
+                batch, parsed, cfg.box_threshold, cfg.text_threshold, cfg.max_detections
             )
             logits = self.segmenter.segment(batch, [d.boxes for d in dets])
             for j, (det, lg) in enumerate(zip(dets, logits, strict=True)):
@@ -294,12 +292,12 @@ class SpatialSemanticEncoder:
             self.disparity(frames), cfg.normalize, cfg.low, cfg.high, episode_ends
         )
 
-    def __call__(self, frames: np.ndarray, prompt: str | Sequence[str]) -> np.ndarray:
+    def __call__(self, frames: np.ndarray, prompt: PromptLike) -> np.ndarray:
         """z = z_f ⊕ z_d: (N, 2, H, W) float32 in [0, 1], mask channel first."""
         frames = _as_frames(frames)
         return np.stack([self.masks(frames, prompt).mask, self.depth(frames)], axis=1)
 
-    def observation(self, frames: np.ndarray, prompt: str | Sequence[str]) -> np.ndarray:
+    def observation(self, frames: np.ndarray, prompt: PromptLike) -> np.ndarray:
         """z exactly as an assembled dataset holds it for these frames: (N, 2, H, W) float16,
         through the stores' quantisation (mask to 0..255, depth to float16). A deployed policy
         calls this, so it sees what it was trained on: bit for bit on the same batches and

@@ -30,12 +30,13 @@ from pipeline.config import DepthConfig, SegmentConfig
 from pipeline.errors import ConfigError, StoreError
 from pipeline.features.encoder import (
     MaskResult,
+    PromptLike,
     normalize_depth,
-    prompt_classes,
     spatial_semantic,
     stored_depth,
     stored_mask,
 )
+from pipeline.prompt import Prompt
 
 
 def recorded_class_names(env_args: Any, kind: str) -> dict[int, str] | None:
@@ -127,14 +128,14 @@ class GroundTruthEncoder:
         self.segment_config = segment or SegmentConfig(method="ground_truth")
         self.depth_config = depth or DepthConfig(method="ground_truth")
 
-    def ids(self, prompt: str | Sequence[str], where: str = "prompt") -> list[list[int]]:
-        return class_ids(self.names, prompt_classes(prompt), where)
+    def ids(self, prompt: PromptLike, where: str = "prompt") -> list[list[int]]:
+        return class_ids(self.names, list(Prompt.parse(prompt, where).classes), where)
 
-    def masks(self, seg: np.ndarray, prompt: str | Sequence[str], where: str = "") -> MaskResult:
+    def masks(self, seg: np.ndarray, prompt: PromptLike, where: str = "") -> MaskResult:
         """The prompt classes' pixels of (N, H, W) class ids, fused by max, with one box per
         class present (xyxy pixels, score 1), padded to `segment.max_detections`."""
         seg = as_ids(seg, where or "segmentation")
-        classes = prompt_classes(prompt)
+        classes = list(Prompt.parse(prompt, where or "prompt").classes)
         ids = class_ids(self.names, classes, where or "prompt")
         n = len(seg)
         k = self.segment_config.max_detections

@@ -20,7 +20,7 @@ from tqdm import tqdm
 from pipeline import config, schema
 from pipeline.config import AssembleStage
 from pipeline.errors import StoreError
-from pipeline.features.encoder import normalize_prompt
+from pipeline.prompt import Prompt
 from pipeline.stages.report import StageReport
 from pipeline.stages.runner import Stage
 from pipeline.store import Store, StoreWriter, stats
@@ -42,10 +42,10 @@ def build_dataset(
     src, dep, msk = Store(imported, "imported"), Store(depth, "depth"), Store(mask, "mask")
     for derived in (dep, msk):
         derived.check_input("imported", src)
-    if msk.attrs.get("prompt") != normalize_prompt(cfg.prompt):
+    if msk.attrs.get("prompt") != Prompt.parse(cfg.prompt).text:
         raise StoreError(
             f"{mask}: segmented with the prompt {msk.attrs.get('prompt')!r}, but variant "
-            f"{cfg.variant} has {normalize_prompt(cfg.prompt)!r}: rebuild it (dvc repro)"
+            f"{cfg.variant} has {Prompt.parse(cfg.prompt).text!r}: rebuild it (dvc repro)"
         )
     cameras = list(msk.attrs.get(schema.ATTR_CAMERAS) or [])
     depth_cams = list(dep.attrs.get(schema.ATTR_CAMERAS) or [])

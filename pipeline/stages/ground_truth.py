@@ -21,10 +21,11 @@ from typing import Any
 from tqdm import tqdm
 
 from pipeline import schema
-from pipeline.config import DepthStage, SegmentStage, check_prompt, to_dict
+from pipeline.config import DepthStage, SegmentStage, to_dict
 from pipeline.errors import StoreError
-from pipeline.features.encoder import normalize_prompt, prompt_classes, stored_depth, stored_mask
+from pipeline.features.encoder import stored_depth, stored_mask
 from pipeline.features.ground_truth import GroundTruthEncoder, class_ids, recorded_class_names
+from pipeline.prompt import Prompt
 from pipeline.stages.common import select_cameras
 from pipeline.stages.report import StageReport
 from pipeline.store import Store, StoreWriter
@@ -137,8 +138,8 @@ def build_masks(
 ) -> StageReport:
     """The mask store of variant `cfg.variant` from `imported`'s own segmentation: the prompt
     classes' pixels, fused by max, with one box per class present."""
-    check_prompt(cfg.prompt, f"variants.{cfg.variant}.prompt")
-    prompt, classes = normalize_prompt(cfg.prompt), prompt_classes(cfg.prompt)
+    parsed = Prompt.parse(cfg.prompt, f"variants.{cfg.variant}.prompt")
+    prompt, classes = parsed.text, list(parsed.classes)
     check_output(out, inputs=[imported], force=force)
     store = Store(imported, "imported")
     cameras = select_cameras(store, cfg.cameras, f"variants.{cfg.variant}.cameras")

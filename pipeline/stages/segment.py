@@ -11,10 +11,11 @@ from __future__ import annotations
 from pathlib import Path
 
 from pipeline import config, schema
-from pipeline.config import SegmentStage, check_prompt, to_dict
+from pipeline.config import SegmentStage, to_dict
 from pipeline.execution import Executor, Result, executor_for
-from pipeline.features.encoder import SpatialSemanticEncoder, normalize_prompt, prompt_classes
+from pipeline.features.encoder import SpatialSemanticEncoder
 from pipeline.features.models.loading import absolute
+from pipeline.prompt import Prompt
 from pipeline.stages import ground_truth
 from pipeline.stages.common import run_model_stage, select_cameras
 from pipeline.stages.report import StageReport
@@ -36,15 +37,15 @@ def build_masks(
     """Write the mask store of variant `cfg.variant` from the imported store `imported`."""
     if cfg.segment.method == "ground_truth":  # the source's own segmentation, no model
         return ground_truth.build_masks(cfg, imported, out, force=force, progress=progress)
-    check_prompt(cfg.prompt, f"variants.{cfg.variant}.prompt")
-    prompt, classes = normalize_prompt(cfg.prompt), prompt_classes(cfg.prompt)
+    parsed = Prompt.parse(cfg.prompt, f"variants.{cfg.variant}.prompt")
+    prompt, classes = parsed.text, list(parsed.classes)
     check_output(out, inputs=[imported], force=force)  # before any model loads
     store = Store(imported, "imported")
     cameras = select_cameras(store, cfg.cameras, f"variants.{cfg.variant}.cameras")
     encoder = SpatialSemanticEncoder(cfg.models, cfg.segment, None)
     models = encoder.provenance(("detector", "segmenter"))["models"]
     task = SegmentTask(
-        str(imported.resolve()), tuple(cameras), absolute(cfg.models), cfg.segment, prompt
+        str(imported.resolve()), tuple(cameras), absolute(cfg.models), cfg.segment, parsed
     )
     attrs = schema.provenance(
         params={

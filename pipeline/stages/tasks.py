@@ -22,6 +22,7 @@ from pipeline.features.encoder import (
     stored_depth,
     stored_mask,
 )
+from pipeline.prompt import Prompt
 from pipeline.store import Store
 
 
@@ -100,7 +101,7 @@ class SegmentTask:
     cameras: tuple[str, ...]
     models: ModelsConfig
     segment: SegmentConfig
-    prompt: str
+    prompt: Prompt  # parsed once, in the driver
 
     @property
     def batch(self) -> int:

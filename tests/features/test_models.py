@@ -17,12 +17,11 @@ from pipeline.features.models.grounded_sam2 import (
     GroundingDino,
     Sam2,
     frames_nchw,
-    normalize_prompt,
-    prompt_classes,
     resize_uint8_bilinear,
 )
 from pipeline.features.models.loading import SMOKE_MARKER, resolve, resolve_device, weights_sha256
 from pipeline.features.models.tiny import write_tiny_models
+from pipeline.prompt import Prompt
 
 CPU = torch.device("cpu")
 PROMPT = "rice. bowl."
@@ -112,15 +111,27 @@ def test_resolve_device() -> None:
         ("Knob", "knob."),
     ],
 )
-def test_normalize_prompt(prompt: str | list[str], expected: str) -> None:
-    assert normalize_prompt(prompt) == expected
-    assert normalize_prompt(expected) == expected
-    assert prompt_classes(prompt) == expected[:-1].split(". ")
+def test_a_prompt_is_parsed_once_by_one_rule(prompt: str | list[str], expected: str) -> None:
+    parsed = Prompt.parse(prompt)
+    assert parsed.text == expected and str(parsed) == expected
+    assert Prompt.parse(expected) == parsed and Prompt.parse(parsed) is parsed
+    assert list(parsed.classes) == expected[:-1].split(". ")
 
 
-def test_empty_prompt_is_an_error() -> None:
-    with pytest.raises(ConfigError, match="names no class"):
-        normalize_prompt(" . ")
+@pytest.mark.parametrize(
+    ("bad", "message"),
+    [
+        (" . ", "must name a class"),
+        ("", "must name a class"),
+        (None, "must name a class"),
+        (["a.b"], "contains '.', which separates classes"),
+        (". ".join(["granule"] * 40), "characters long; the detector's text encoder takes"),
+    ],
+)
+def test_bad_prompts_are_one_line_errors_naming_where(bad: object, message: str) -> None:
+    with pytest.raises(ConfigError, match=message) as err:
+        Prompt.parse(bad, "variants.v.prompt")
+    assert str(err.value).startswith("variants.v.prompt") and "\n" not in str(err.value)
 
 
 def _dino_reference(tiny: Path, frame: np.ndarray, box_t: float, text_t: float) -> dict:

@@ -10,7 +10,6 @@ logits upsampled bilinearly to the frame), which gives the same tensors where to
 
 from __future__ import annotations
 
-import re
 from collections.abc import Iterator, Sequence
 from contextlib import AbstractContextManager, ExitStack, contextmanager, nullcontext
 from dataclasses import dataclass
@@ -21,8 +20,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pipeline.errors import ConfigError, ModelError, SourceError
+from pipeline.errors import ModelError, SourceError
 from pipeline.features.models.loading import FETCH_HINT, ResolvedModel, load, read_json
+from pipeline.prompt import Prompt
 
 
 @contextmanager
@@ -40,24 +40,6 @@ def frame_size_errors(role: str, frames: np.ndarray) -> Iterator[None]:
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-
-
-def prompt_classes(prompt: str | Sequence[str]) -> list[str]:
-    """The classes of a prompt: `"Rice. Bowl"` or `["rice", "bowl"]` → `["rice", "bowl"]`."""
-    parts = prompt.split(".") if isinstance(prompt, str) else list(prompt)
-    classes = [re.sub(r"\s+", " ", p).strip().lower() for p in parts]
-    classes = [c for c in classes if c]
-    if not classes:
-        raise ConfigError(f"prompt {prompt!r} names no class; write e.g. 'rice. bowl.'")
-    for c in classes:
-        if "." in c:
-            raise ConfigError(f"prompt class {c!r} contains '.', which separates classes")
-    return classes
-
-
-def normalize_prompt(prompt: str | Sequence[str]) -> str:
-    """What Grounding DINO was trained on: lower case, classes separated by `. `, ending in `.`."""
-    return ". ".join(prompt_classes(prompt)) + "."
 
 
 @contextmanager
@@ -159,19 +141,19 @@ class GroundingDino:
     def detect(
         self,
         frames: np.ndarray,
-        prompt: str,
+        prompt: Prompt,
         box_threshold: float,
         text_threshold: float,
         max_detections: int,
     ) -> list[Detections]:
-        """Detections for each frame of a (N,H,W,3) uint8 batch; `prompt` already normalised."""
+        """Detections for each frame of a (N,H,W,3) uint8 batch, for the parsed `prompt`."""
         from transformers.image_transforms import center_to_corners_format
 
         n, h, w = frames.shape[:3]
         with frame_size_errors("detector", frames):
             enc = self.processor(
                 images=list(frames),
-                text=[prompt] * n,
+                text=[prompt.text] * n,
                 return_tensors="pt",
                 input_data_format="channels_last",  # said, not guessed from the shape
             )
@@ -185,7 +167,7 @@ class GroundingDino:
         boxes: torch.Tensor = center_to_corners_format(out.pred_boxes.float())  # type: ignore[assignment]
         boxes = boxes * torch.tensor([w, h, w, h], dtype=torch.float32, device=boxes.device)
         ids = enc["input_ids"][0].tolist()
-        spans = self.class_spans(ids, len(prompt_classes(prompt)))
+        spans = self.class_spans(ids, len(prompt.classes))
         results = []
         for i in range(n):
             keep = torch.nonzero(scores[i] > box_threshold).flatten()
