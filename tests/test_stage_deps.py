@@ -42,7 +42,7 @@ def test_closure_follows_lazy_imports_packages_and_the_codec_package() -> None:
     for path in (
         "pipeline/__init__.py",
         "pipeline/sources/__init__.py",
-        "pipeline/sources/hdf5.py",
+        "pipeline/sources/hdf5/importer.py",
         "pipeline/store/codecs.py",
         "s2-zarr-codecs/s2_zarr_codecs/__init__.py",
         "stages/import_source.py",
@@ -74,7 +74,7 @@ def test_dvc_status_follows_the_closure(tmp_path: Path) -> None:
     loaded = json.loads(run(repo, sys.executable, "-c", wrapper).stdout.splitlines()[-1])
     files = {stage_deps.module_file(m, None) for m in loaded}
     used = {str(f.relative_to(REPO)) for f in files if f is not None}
-    assert "pipeline/sources/hdf5.py" in used and "pipeline/store/codecs.py" in used
+    assert "pipeline/sources/hdf5/importer.py" in used and "pipeline/store/codecs.py" in used
     assert used - _code()["import"] == set()
 
     # Outside the import stage's closure: the stage stays up to date.

@@ -162,7 +162,7 @@ def test_grounding_dino_batched_equals_transformers(
     tiny: Path, models: ModelsConfig, frames: np.ndarray, box_t: float
 ) -> None:
     dino = GroundingDino(resolve(models, "detector"), CPU)
-    dets = dino.detect(frames, PROMPT, box_t, 0.25, max_detections=1000)
+    dets = dino.detect(frames, Prompt.parse(PROMPT), box_t, 0.25, max_detections=1000)
     for frame, det in zip(frames, dets, strict=True):
         ref = _dino_reference(tiny, frame, box_t, 0.25)
         order = torch.argsort(ref["scores"], descending=True, stable=True)
@@ -171,7 +171,7 @@ def test_grounding_dino_batched_equals_transformers(
         np.testing.assert_allclose(det.boxes, ref["boxes"][order].numpy(), rtol=1e-4, atol=1e-3)
         assert det.phrases == [ref["text_labels"][i] for i in order.tolist()]
     # the cap keeps the best K
-    capped = dino.detect(frames, PROMPT, box_t, 0.25, max_detections=3)
+    capped = dino.detect(frames, Prompt.parse(PROMPT), box_t, 0.25, max_detections=3)
     for full, top in zip(dets, capped, strict=True):
         np.testing.assert_array_equal(top.scores, full.scores[:3])
 

@@ -198,7 +198,9 @@ def test_assemble_refuses_stores_of_another_recording(
         build_dataset(cfg, tmp_path / "other.zarr", built["depth"], built["mask"], tmp_path / "o")
     # The same recording imported again, lossily: same sha256, same episodes, other frames.
     raw = Path(Store(imported).attrs["source"]["path"])
-    import_hdf5(raw, tmp_path / "lossy.zarr", cameras=[CAM], storage={"images": "h264"})
+    import_hdf5(
+        hdf5_source(raw, cameras=[CAM], storage={"images": "h264"}), tmp_path / "lossy.zarr"
+    )
     lossy = Store(tmp_path / "lossy.zarr")
     assert lossy.attrs["source"]["sha256"] == Store(imported).attrs["source"]["sha256"]
     with pytest.raises(StoreError, match=r"\(content [0-9a-f]{12}\), not from .*lossy\.zarr"):
