@@ -3,17 +3,21 @@
 The one helper for tests that run `dvc`: it copies dvc.yaml and every folder of code a stage
 lists as a dep (a stage whose dep is missing does not run), writes the test's params.yaml and
 runs `git init` + `dvc init`. `dvc(repo, ...)` runs DVC from the test's interpreter, with its
-folder first on PATH so the stages' `python` is the same one.
+folder first on PATH so the stages' `python` is the same one; `ran` says which stages a run
+ran, `lock_md5` what they wrote, `edit_params` edits params.yaml as a user's editor would.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import sys
 from collections.abc import Mapping
 from pathlib import Path
+
+import yaml
 
 from tests.conftest import REPO
 
@@ -55,3 +59,30 @@ def make_dvc_repo(root: Path, params: str) -> Path:
     dvc(root, "init", "-q")
     dvc(root, "config", "core.analytics", "false")
     return root
+
+
+def ran(res: subprocess.CompletedProcess[str]) -> set[str]:
+    """The stages a `dvc repro` or `dvc exp run` ran."""
+    return set(re.findall(r"Running stage '([^']+)'", res.stdout))
+
+
+def lock_md5(repo: Path) -> dict[str, str]:
+    """Every stage output's md5 as DVC recorded it: equal md5, equal bytes."""
+    lock = yaml.safe_load((repo / "dvc.lock").read_text())
+    return {o["path"]: o["md5"] for st in lock["stages"].values() for o in st.get("outs", [])}
+
+
+def edit_params(repo: Path, change: dict[str, object]) -> None:
+    """Set dotted keys in params.yaml as a user's editor would: comments and order kept."""
+    from ruamel.yaml import YAML
+
+    y = YAML()
+    data = y.load((repo / "params.yaml").read_text())
+    for dotted, value in change.items():
+        *path, last = dotted.split(".")
+        node = data
+        for k in path:
+            node = node.setdefault(k, {})
+        node[last] = value
+    with (repo / "params.yaml").open("w") as f:
+        y.dump(data, f)

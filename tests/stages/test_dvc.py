@@ -2,10 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -17,27 +13,15 @@ from pipeline.samples.hdf5 import write_sample_hdf5
 from pipeline.sources.hdf5 import import_hdf5
 from pipeline.store import Store
 from tests.conftest import REPO, hdf5_source
+from tests.dvc_repo import dvc, make_dvc_repo
 
 pytestmark = pytest.mark.slow  # dvc repro in real repositories
-
-
-def _run(repo: Path, *args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
-    env = dict(os.environ)
-    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
-    res = subprocess.run(list(args), cwd=repo, env=env, capture_output=True, text=True)
-    if check and res.returncode != 0:
-        raise AssertionError(f"{args} failed:\n{res.stdout}\n{res.stderr}")
-    return res
 
 
 @pytest.fixture(scope="module")
 def dvc_repo(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A fresh git + DVC repository holding the project's stage graph and small samples."""
-    repo = tmp_path_factory.mktemp("dvcrepo")
-    for name in ("dvc.yaml", "params.yaml"):
-        shutil.copy(REPO / name, repo / name)
-    for name in ("stages", "pipeline", "s2-zarr-codecs"):
-        shutil.copytree(REPO / name, repo / name, ignore=shutil.ignore_patterns("__pycache__"))
+    repo = make_dvc_repo(tmp_path_factory.mktemp("dvcrepo"), (REPO / "params.yaml").read_text())
     params = yaml.safe_load((repo / "params.yaml").read_text())
     for name, src in params["sources"].items():
         instance = "cereal" if "cereal" in name else "rice"
@@ -45,14 +29,11 @@ def dvc_repo(tmp_path_factory: pytest.TempPathFactory) -> Path:
             write_sample_hdf5(repo / src["path"], instance=instance, demos=3, seed=1, frames=10)
         else:
             write_sample_bags(repo / src["path"], instance=instance, episodes=2, seed=1)
-    _run(repo, "git", "init", "-q")
-    _run(repo, sys.executable, "-m", "dvc", "init", "-q")
-    _run(repo, sys.executable, "-m", "dvc", "config", "core.analytics", "false")
     return repo
 
 
 def test_repro_imports_then_does_nothing(dvc_repo: Path, tmp_path: Path) -> None:
-    res = _run(dvc_repo, sys.executable, "-m", "dvc", "repro", "import")
+    res = dvc(dvc_repo, "repro", "import")
     assert "Running stage 'import@scoop_rice'" in res.stdout
     assert "Running stage 'import@scoop_cereal'" in res.stdout
     assert "Running stage 'import@scoop_bags'" in res.stdout
@@ -78,18 +59,18 @@ def test_repro_imports_then_does_nothing(dvc_repo: Path, tmp_path: Path) -> None
         "robot0_agentview_left_image",
     ]
     lock = (dvc_repo / "dvc.lock").read_text()
-    again = _run(dvc_repo, sys.executable, "-m", "dvc", "repro", "import")
+    again = dvc(dvc_repo, "repro", "import")
     assert "Running stage" not in again.stdout
     assert "up to date" in again.stdout
     assert (dvc_repo / "dvc.lock").read_text() == lock
 
 
 def test_param_change_reruns_only_its_stage(dvc_repo: Path) -> None:
-    _run(dvc_repo, sys.executable, "-m", "dvc", "repro", "import")
+    dvc(dvc_repo, "repro", "import")
     params = yaml.safe_load((dvc_repo / "params.yaml").read_text())
     params["sources"]["scoop_cereal"]["filter_key"] = "valid"
     (dvc_repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    res = _run(dvc_repo, sys.executable, "-m", "dvc", "repro", "import")
+    res = dvc(dvc_repo, "repro", "import")
     assert "Running stage 'import@scoop_cereal'" in res.stdout
     assert "Running stage 'import@scoop_rice'" not in res.stdout
     assert "Running stage 'import@scoop_bags'" not in res.stdout
@@ -100,7 +81,7 @@ def test_stage_error_is_one_clear_line(dvc_repo: Path) -> None:
     params = yaml.safe_load((dvc_repo / "params.yaml").read_text())
     params["sources"]["scoop_rice"]["cameras"] = ["robot0_wrist_image"]
     (dvc_repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    res = _run(dvc_repo, sys.executable, "-m", "dvc", "repro", "import@scoop_rice", check=False)
+    res = dvc(dvc_repo, "repro", "import@scoop_rice", check=False)
     assert res.returncode != 0
     assert (
         "import@scoop_rice: error: data/raw/scoop_rice.hdf5: camera key 'robot0_wrist_image' "

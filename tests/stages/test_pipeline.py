@@ -21,14 +21,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from pipeline import schema
 from pipeline.features.models.tiny import write_tiny_models
 from pipeline.samples.bags import write_sample_bags
 from pipeline.samples.hdf5 import write_sample_hdf5
 from pipeline.store import Store
-from tests.conftest import REPO
+from tests.dvc_repo import dvc, edit_params, lock_md5, make_dvc_repo, ran
 from tests.ray_cluster import RayCluster, free_port
 
 pytestmark = pytest.mark.slow  # a Ray cluster and dvc repro of every stage
@@ -57,49 +56,6 @@ ALL = {
 }
 
 
-def dvc(repo: Path, *args: str, env: dict[str, str] | None = None, check: bool = True):
-    full = dict(os.environ)
-    full["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{full.get('PATH', '')}"
-    full.update(env or {})
-    res = subprocess.run(
-        [sys.executable, "-m", "dvc", *args],
-        cwd=repo,
-        env=full,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    if check and res.returncode != 0:
-        raise AssertionError(f"dvc {' '.join(args)} failed:\n{res.stdout}\n{res.stderr}")
-    return res
-
-
-def ran(res: subprocess.CompletedProcess[str]) -> set[str]:
-    return set(re.findall(r"Running stage '([^']+)'", res.stdout))
-
-
-def lock_md5(repo: Path) -> dict[str, str]:
-    """Every stage output's md5 as DVC recorded it: equal md5, equal bytes."""
-    lock = yaml.safe_load((repo / "dvc.lock").read_text())
-    return {o["path"]: o["md5"] for st in lock["stages"].values() for o in st.get("outs", [])}
-
-
-def edit_params(repo: Path, change: dict[str, object]) -> None:
-    """Set dotted keys in params.yaml as a user's editor would: comments and order kept."""
-    from ruamel.yaml import YAML
-
-    y = YAML()
-    data = y.load((repo / "params.yaml").read_text())
-    for dotted, value in change.items():
-        *path, last = dotted.split(".")
-        node = data
-        for k in path:
-            node = node.setdefault(k, {})
-        node[last] = value
-    with (repo / "params.yaml").open("w") as f:
-        y.dump(data, f)
-
-
 @pytest.fixture(scope="module")
 def ray_env(ray_head: RayCluster) -> dict[str, str]:
     return {"RAY_ADDRESS": ray_head.address}
@@ -107,22 +63,10 @@ def ray_env(ray_head: RayCluster) -> dict[str, str]:
 
 @pytest.fixture(scope="module")
 def repo(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("pipeline")
-    shutil.copy(REPO / "dvc.yaml", root / "dvc.yaml")
-    for name in ("stages", "pipeline", "s2-zarr-codecs"):
-        shutil.copytree(REPO / name, root / name, ignore=shutil.ignore_patterns("__pycache__"))
-    (root / "params.yaml").write_text(PARAMS)
+    root = make_dvc_repo(tmp_path_factory.mktemp("pipeline"), PARAMS)
     write_sample_hdf5(root / "data/raw/rice.hdf5", instance="rice", demos=2, seed=1, frames=8)
     write_sample_hdf5(root / "data/raw/cereal.hdf5", instance="cereal", demos=2, seed=2, frames=8)
     write_tiny_models(root / "weights")
-    for args in (
-        ["git", "init", "-q"],
-        ["git", "config", "user.email", "t@example.com"],
-        ["git", "config", "user.name", "t"],
-    ):
-        subprocess.run(args, cwd=root, check=True)
-    dvc(root, "init", "-q")
-    dvc(root, "config", "core.analytics", "false")
     return root
 
 

@@ -10,17 +10,17 @@ with `dvc commit`, so only the trainer's stages run here."""
 
 from __future__ import annotations
 
+import io
 import json
-import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from pipeline.config import load_params, nest_experiment, section_keys
 from tests.conftest import REPO
+from tests.dvc_repo import dvc as dvc_run
+from tests.dvc_repo import make_dvc_repo, run
 from tests.trainer.test_trainer import SMALL
 from tests.trainer_stores import CAMERA, VARIANTS, Stores
 
@@ -33,28 +33,14 @@ UPSTREAM = [
 ]
 
 
-def _run(repo: Path, *args: str) -> subprocess.CompletedProcess[str]:
-    env = dict(os.environ, OMP_NUM_THREADS="1")  # small models: one thread is steadier
-    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
-    res = subprocess.run(list(args), cwd=repo, env=env, capture_output=True, text=True)
-    if res.returncode != 0:
-        raise AssertionError(f"{args} failed:\n{res.stdout}\n{res.stderr}")
-    return res
-
-
 def dvc(repo: Path, *args: str) -> str:
-    return _run(repo, sys.executable, "-m", "dvc", *args).stdout
+    # Small models: one thread is steadier.
+    return dvc_run(repo, *args, env={"OMP_NUM_THREADS": "1"}).stdout
 
 
 @pytest.fixture(scope="module")
 def repo(tmp_path_factory: pytest.TempPathFactory, trainer_stores: Stores) -> Path:
     stores = trainer_stores
-    repo = tmp_path_factory.mktemp("trainrepo")
-    shutil.copytree(stores.root / "data", repo / "data")
-    shutil.copytree(stores.root / "weights", repo / "weights")
-    shutil.copy(REPO / "dvc.yaml", repo / "dvc.yaml")
-    for name in ("stages", "pipeline", "trainer", "s2-zarr-codecs"):
-        shutil.copytree(REPO / name, repo / name, ignore=shutil.ignore_patterns("__pycache__"))
     from ruamel.yaml import YAML
 
     rt = YAML()  # round trip: keeps params.yaml's anchors and merge keys
@@ -70,13 +56,13 @@ def repo(tmp_path_factory: pytest.TempPathFactory, trainer_stores: Stores) -> Pa
     params["experiments"]["s2_rice"]["train"].update(small["train"])  # the anchor rgb merges
     for exp in params["experiments"].values():
         exp["eval"].update(small["eval"])
-    with (repo / "params.yaml").open("w") as f:
-        rt.dump(params, f)
+    text = io.StringIO()
+    rt.dump(params, text)
+    repo = make_dvc_repo(tmp_path_factory.mktemp("trainrepo"), text.getvalue())
+    shutil.copytree(stores.root / "data", repo / "data")
+    shutil.copytree(stores.root / "weights", repo / "weights")
     exps = load_params(repo / "params.yaml").experiments
     assert exps["rgb_rice"].steps == 3 and exps["rgb_rice"].obs == ["rgb"]  # merged
-    _run(repo, "git", "init", "-q")
-    dvc(repo, "init", "-q")
-    dvc(repo, "config", "core.analytics", "false")
     dvc(repo, "commit", "-f", *UPSTREAM)  # the stores as those stages would have built them
     return repo
 
@@ -99,8 +85,8 @@ def test_repro_trains_and_evaluates_then_exp_run_reruns_only_its_stages(repo: Pa
     assert "up to date" in dvc(repo, "status") or "Data and pipelines are up to date" in dvc(
         repo, "status"
     )
-    _run(repo, "git", "add", "-A")
-    _run(repo, "git", "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "trained")
+    run(repo, "git", "add", "-A")
+    run(repo, "git", "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "trained")
     out = dvc(
         repo,
         "exp",
