@@ -142,7 +142,7 @@ def test_a_policy_on_model_built_features_sees_its_models_in_closed_loop(
             "variants": {"rice": {"source": "rice", "prompt": "rice. bowl."}},
             "depth": {"batch_size": 1},
             "segment": {"box_threshold": 0.0, "max_detections": 2, "batch_size": 1},
-            "ray": {"enabled": False},
+            "ray": {"enabled": False, "threads_per_actor": 1},  # the thread count set above
         }
     )
     paths = [tmp_path / f for f in ("rice.zarr", "d.zarr", "m.zarr", "ds.zarr")]
