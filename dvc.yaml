@@ -82,6 +82,7 @@ stages:
         - pipeline/execution/threads.py
         - pipeline/execution/work.py
         - pipeline/features/__init__.py
+        - pipeline/features/channels.py
         - pipeline/features/encoder.py
         - pipeline/features/ground_truth.py
         - pipeline/features/models/__init__.py
@@ -138,6 +139,7 @@ stages:
         - pipeline/execution/threads.py
         - pipeline/execution/work.py
         - pipeline/features/__init__.py
+        - pipeline/features/channels.py
         - pipeline/features/encoder.py
         - pipeline/features/ground_truth.py
         - pipeline/features/models/__init__.py
@@ -191,6 +193,8 @@ stages:
         - pipeline/config/stages.py
         - pipeline/config/yaml_file.py
         - pipeline/errors.py
+        - pipeline/features/__init__.py
+        - pipeline/features/channels.py
         - pipeline/interrupts.py
         - pipeline/prompt.py
         - pipeline/schema.py
@@ -299,6 +303,7 @@ stages:
         - pipeline/config/yaml_file.py
         - pipeline/errors.py
         - pipeline/features/__init__.py
+        - pipeline/features/channels.py
         - pipeline/features/encoder.py
         - pipeline/features/models/__init__.py
         - pipeline/features/models/depth.py

@@ -34,12 +34,8 @@ from pipeline.config import (
     SegmentConfig,
     parse_section,
 )
-from pipeline.features.encoder import (
-    SpatialSemanticEncoder,
-    spatial_semantic,
-    stored_depth,
-    stored_mask,
-)
+from pipeline.features.channels import spatial_semantic, stored_depth, stored_mask
+from pipeline.features.encoder import SpatialSemanticEncoder
 from pipeline.features.models.loading import ROLES, Role, resolve_device
 from pipeline.prompt import Prompt
 from trainer.checkpoint import CheckpointError, checkpoint_path, load_checkpoint

@@ -28,6 +28,7 @@ stages:
         - ../../pipeline/execution/threads.py
         - ../../pipeline/execution/work.py
         - ../../pipeline/features/__init__.py
+        - ../../pipeline/features/channels.py
         - ../../pipeline/features/encoder.py
         - ../../pipeline/features/ground_truth.py
         - ../../pipeline/features/models/__init__.py

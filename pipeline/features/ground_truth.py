@@ -28,14 +28,8 @@ import numpy as np
 from pipeline import schema
 from pipeline.config import DepthConfig, SegmentConfig
 from pipeline.errors import ConfigError, StoreError
-from pipeline.features.encoder import (
-    MaskResult,
-    PromptLike,
-    normalize_depth,
-    spatial_semantic,
-    stored_depth,
-    stored_mask,
-)
+from pipeline.features.channels import normalize_depth, spatial_semantic, stored_depth, stored_mask
+from pipeline.features.encoder import MaskResult, PromptLike
 from pipeline.prompt import Prompt
 
 

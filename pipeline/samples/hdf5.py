@@ -66,28 +66,31 @@ def write_sample_hdf5(
             total = 0
             for i in range(demos):
                 steps = list(scene.scoop_episode(instance, frames, seed * 1000 + i, size, cameras))
-                n = len(steps)
-                name = f"demo_{i + 1}"
-                names.append(name)
-                demo = data.create_group(name)
-                demo.attrs["num_samples"] = n
+                names.append(f"demo_{i + 1}")
+                demo = data.create_group(names[-1])
+                demo.attrs["num_samples"] = len(steps)
                 demo.attrs["ep_meta"] = json.dumps({"lang": inst.instruction, "instance": instance})
-                obs = _observations(steps, cameras, ground_truth)
-                for key, value in obs.items():
-                    chunks = (1, *value.shape[1:]) if compress and value.ndim > 2 else None
-                    demo.create_dataset(f"obs/{key}", data=value, chunks=chunks, **opts)
-                demo.create_dataset(
-                    "actions", data=np.stack([s.action for s in steps]).astype(np.float64)
-                )
-                demo.create_dataset("rewards", data=np.zeros(n))
-                demo.create_dataset("dones", data=np.r_[np.zeros(n - 1), 1].astype(np.int64))
-                total += n
+                _write_demo(demo, steps, _observations(steps, cameras, ground_truth), opts)
+                total += len(steps)
             data.attrs["total"] = total
             n_valid = max(1, demos // 5) if demos > 1 else 0
             f.create_dataset("mask/train", data=np.array(names[: demos - n_valid], dtype="S"))
             f.create_dataset("mask/valid", data=np.array(names[demos - n_valid :], dtype="S"))
         claim.commit()
     return out
+
+
+def _write_demo(
+    demo: h5py.Group, steps: list[scene.Step], obs: dict[str, np.ndarray], opts: dict[str, Any]
+) -> None:
+    """One demo's arrays as robomimic lays them out: obs/<key>, actions, rewards, dones."""
+    n = len(steps)
+    for key, value in obs.items():
+        chunks = (1, *value.shape[1:]) if opts and value.ndim > 2 else None
+        demo.create_dataset(f"obs/{key}", data=value, chunks=chunks, **opts)
+    demo.create_dataset("actions", data=np.stack([s.action for s in steps]).astype(np.float64))
+    demo.create_dataset("rewards", data=np.zeros(n))
+    demo.create_dataset("dones", data=np.r_[np.zeros(n - 1), 1].astype(np.int64))
 
 
 def env_args(

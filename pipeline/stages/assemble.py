@@ -20,11 +20,50 @@ from tqdm import tqdm
 from pipeline import config, schema
 from pipeline.config import AssembleStage
 from pipeline.errors import StoreError
+from pipeline.features.channels import spatial_semantic
 from pipeline.prompt import Prompt
 from pipeline.stages.report import StageReport
 from pipeline.stages.runner import Stage
 from pipeline.store import Store, StoreWriter, stats
 from pipeline.store.outputs import check_output
+
+
+def _check_inputs(cfg: AssembleStage, src: Store, dep: Store, msk: Store) -> list[str]:
+    """The depth and mask stores were computed from `src`, for this prompt, with depth for every
+    camera the masks cover; the cameras, in the mask store's order."""
+    for derived in (dep, msk):
+        derived.check_input("imported", src)
+    prompt = Prompt.parse(cfg.prompt, f"variants.{cfg.variant}.prompt").text
+    if msk.attrs.get("prompt") != prompt:
+        raise StoreError(
+            f"{msk.path}: segmented with the prompt {msk.attrs.get('prompt')!r}, but variant "
+            f"{cfg.variant} has {prompt!r}: rebuild it (dvc repro)"
+        )
+    cameras = list(msk.attrs.get(schema.ATTR_CAMERAS) or [])
+    depth_cams = list(dep.attrs.get(schema.ATTR_CAMERAS) or [])
+    if missing := [c for c in cameras if c not in depth_cams]:
+        raise StoreError(f"{dep.path}: has no depth for camera {missing[0]} (it has {depth_cams})")
+    return cameras
+
+
+def _provenance(
+    cfg: AssembleStage, src: Store, dep: Store, msk: Store, cameras: list[str], lowdim: list[str]
+) -> dict[str, Any]:
+    models = {**dep.attrs.get(schema.ATTR_MODELS, {}), **msk.attrs.get(schema.ATTR_MODELS, {})}
+    return schema.provenance(
+        params={"variant": cfg.variant, "prompt": cfg.prompt, "cameras": cfg.cameras},
+        source=src.attrs.get(schema.ATTR_SOURCE, {}),
+        inputs={"imported": src.record(), "depth": dep.record(), "mask": msk.record()},
+        models=models,
+        cameras=cameras,
+        channels=list(schema.CHANNELS),
+        lowdim=[k for k in lowdim if k != "action"],
+        variant=cfg.variant,
+        prompt=msk.attrs.get("prompt"),
+        classes=msk.attrs.get("classes"),
+        segment=(msk.attrs.get(schema.ATTR_PARAMS) or {}).get("segment"),
+        depth=(dep.attrs.get(schema.ATTR_PARAMS) or {}).get("depth"),
+    )
 
 
 def build_dataset(
@@ -40,17 +79,7 @@ def build_dataset(
     """Write variant `cfg.variant`'s dataset from its imported, depth and mask stores."""
     check_output(out, inputs=[imported, depth, mask], force=force)
     src, dep, msk = Store(imported, "imported"), Store(depth, "depth"), Store(mask, "mask")
-    for derived in (dep, msk):
-        derived.check_input("imported", src)
-    if msk.attrs.get("prompt") != Prompt.parse(cfg.prompt).text:
-        raise StoreError(
-            f"{mask}: segmented with the prompt {msk.attrs.get('prompt')!r}, but variant "
-            f"{cfg.variant} has {Prompt.parse(cfg.prompt).text!r}: rebuild it (dvc repro)"
-        )
-    cameras = list(msk.attrs.get(schema.ATTR_CAMERAS) or [])
-    depth_cams = list(dep.attrs.get(schema.ATTR_CAMERAS) or [])
-    if missing := [c for c in cameras if c not in depth_cams]:
-        raise StoreError(f"{depth}: has no depth for camera {missing[0]} (it has {depth_cams})")
+    cameras = _check_inputs(cfg, src, dep, msk)
     lowdim = src.vectors()  # actions and proprioception, not a simulator's per-frame maps
     per_episode: dict[str, list[dict[str, np.ndarray]]] = {k: [] for k in lowdim}
     bar = tqdm(
@@ -61,15 +90,12 @@ def build_dataset(
             rows = src.episode(i, lowdim)
             m = msk.episode(i, [schema.mask_key(c) for c in cameras])
             d = dep.episode(i, [schema.depth_key(c) for c in cameras])
-            episode: dict[str, np.ndarray] = {}
-            for cam in cameras:
-                z = np.empty(
-                    (len(rows["action"]), 2, *m[schema.mask_key(cam)].shape[1:]),
-                    schema.SPATIAL_SEMANTIC_DTYPE,
+            episode = {
+                schema.spatial_semantic_key(cam): spatial_semantic(
+                    m[schema.mask_key(cam)], d[schema.depth_key(cam)]
                 )
-                z[:, 0] = m[schema.mask_key(cam)] / np.float32(schema.MASK_SCALE)
-                z[:, 1] = d[schema.depth_key(cam)]
-                episode[schema.spatial_semantic_key(cam)] = z
+                for cam in cameras
+            }
             for key in lowdim:
                 episode[key] = rows[key]
                 per_episode[key].append(stats.episode_stats(rows[key]))
@@ -80,27 +106,9 @@ def build_dataset(
         for key, eps in per_episode.items():
             for stat, values in stats.stack(eps).items():
                 writer.set_meta(schema.stats_key(key, stat), values)
-        models: dict[str, Any] = {
-            **dep.attrs.get(schema.ATTR_MODELS, {}),
-            **msk.attrs.get(schema.ATTR_MODELS, {}),
-        }
-        writer.commit(
-            schema.provenance(
-                params={"variant": cfg.variant, "prompt": cfg.prompt, "cameras": cfg.cameras},
-                source=src.attrs.get(schema.ATTR_SOURCE, {}),
-                inputs={"imported": src.record(), "depth": dep.record(), "mask": msk.record()},
-                models=models,
-                cameras=cameras,
-                channels=list(schema.CHANNELS),
-                lowdim=[k for k in lowdim if k != "action"],
-                variant=cfg.variant,
-                prompt=msk.attrs.get("prompt"),
-                classes=msk.attrs.get("classes"),
-                segment=(msk.attrs.get(schema.ATTR_PARAMS) or {}).get("segment"),
-                depth=(dep.attrs.get(schema.ATTR_PARAMS) or {}).get("depth"),
-            )
-        )
-    smoke = any(bool(m.get("smoke")) for m in models.values())
+        attrs = _provenance(cfg, src, dep, msk, cameras, lowdim)
+        writer.commit(attrs)
+    smoke = bool(attrs.get(schema.ATTR_SMOKE))
     return StageReport(f"assemble {cfg.variant}", out, src.n_episodes, src.n_frames, smoke=smoke)
 
 

@@ -23,7 +23,7 @@ from tqdm import tqdm
 from pipeline import schema
 from pipeline.config import DepthStage, SegmentStage, to_dict
 from pipeline.errors import StoreError
-from pipeline.features.encoder import stored_depth, stored_mask
+from pipeline.features.channels import stored_depth, stored_mask
 from pipeline.features.ground_truth import GroundTruthEncoder, class_ids, recorded_class_names
 from pipeline.prompt import Prompt
 from pipeline.stages.common import select_cameras

@@ -9,6 +9,7 @@ no detection gets an all-zero mask, counted in the report, never an error.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from pipeline import config, schema
 from pipeline.config import SegmentStage, to_dict
@@ -25,6 +26,26 @@ from pipeline.store import Store
 from pipeline.store.outputs import check_output
 
 
+def _provenance(
+    cfg: SegmentStage, store: Store, models: dict[str, Any], cameras: list[str], prompt: Prompt
+) -> dict[str, Any]:
+    return schema.provenance(
+        params={
+            "variant": cfg.variant,
+            "prompt": cfg.prompt,
+            "cameras": cfg.cameras,
+            "segment": to_dict(cfg.segment),
+        },
+        source=store.attrs.get(schema.ATTR_SOURCE, {}),
+        inputs={"imported": store.record()},
+        models=models,
+        cameras=cameras,
+        variant=cfg.variant,
+        prompt=prompt.text,
+        classes=list(prompt.classes),
+    )
+
+
 def build_masks(
     cfg: SegmentStage,
     imported: Path,
@@ -38,7 +59,6 @@ def build_masks(
     if cfg.segment.method == "ground_truth":  # the source's own segmentation, no model
         return ground_truth.build_masks(cfg, imported, out, force=force, progress=progress)
     parsed = Prompt.parse(cfg.prompt, f"variants.{cfg.variant}.prompt")
-    prompt, classes = parsed.text, list(parsed.classes)
     check_output(out, inputs=[imported], force=force)  # before any model loads
     store = Store(imported, "imported")
     cameras = select_cameras(store, cfg.cameras, f"variants.{cfg.variant}.cameras")
@@ -47,21 +67,7 @@ def build_masks(
     task = SegmentTask(
         str(imported.resolve()), tuple(cameras), absolute(cfg.models), cfg.segment, parsed
     )
-    attrs = schema.provenance(
-        params={
-            "variant": cfg.variant,
-            "prompt": cfg.prompt,
-            "cameras": cfg.cameras,
-            "segment": to_dict(cfg.segment),
-        },
-        source=store.attrs.get(schema.ATTR_SOURCE, {}),
-        inputs={"imported": store.record()},
-        models=models,
-        cameras=cameras,
-        variant=cfg.variant,
-        prompt=prompt,
-        classes=classes,
-    )
+    attrs = _provenance(cfg, store, models, cameras, parsed)
     empty = dict.fromkeys(cameras, 0)  # frames without a detection, per camera
     attrs["frames_without_detection"] = empty
 

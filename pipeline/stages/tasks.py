@@ -16,12 +16,8 @@ import numpy as np
 from pipeline import schema
 from pipeline.config import DepthConfig, ModelsConfig, SegmentConfig
 from pipeline.execution import Result, WorkItem
-from pipeline.features.encoder import (
-    SpatialSemanticEncoder,
-    normalize_depth,
-    stored_depth,
-    stored_mask,
-)
+from pipeline.features.channels import normalize_depth, stored_depth, stored_mask
+from pipeline.features.encoder import SpatialSemanticEncoder
 from pipeline.prompt import Prompt
 from pipeline.store import Store
 

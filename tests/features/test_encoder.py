@@ -14,7 +14,8 @@ from PIL import Image
 from pipeline import schema
 from pipeline.cli import main
 from pipeline.config import DepthConfig, ModelsConfig, SegmentConfig
-from pipeline.features.encoder import SpatialSemanticEncoder, fuse_masks, normalize_depth
+from pipeline.features.channels import normalize_depth
+from pipeline.features.encoder import SpatialSemanticEncoder, fuse_masks
 from pipeline.store import StoreWriter
 from tests.agreement import assert_depth_agrees, assert_detections_agree, assert_masks_agree
 

@@ -17,7 +17,7 @@ from pipeline import schema
 from pipeline.config import AssembleStage, Params, depth_stage, parse_params, segment_stage
 from pipeline.errors import ConfigError, StoreError
 from pipeline.execution import LocalExecutor
-from pipeline.features.encoder import normalize_depth
+from pipeline.features.channels import normalize_depth
 from pipeline.features.ground_truth import GroundTruthEncoder, disparity
 from pipeline.samples.hdf5 import write_sample_hdf5
 from pipeline.sources.hdf5 import import_hdf5

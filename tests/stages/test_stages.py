@@ -25,7 +25,8 @@ from pipeline.config import (
 from pipeline.config.edit import add_variant
 from pipeline.errors import ConfigError, StoreError
 from pipeline.execution import LocalExecutor
-from pipeline.features.encoder import SpatialSemanticEncoder, normalize_depth, stored_mask
+from pipeline.features.channels import normalize_depth, stored_mask
+from pipeline.features.encoder import SpatialSemanticEncoder
 from pipeline.samples.hdf5 import write_sample_hdf5
 from pipeline.sources.hdf5 import import_hdf5
 from pipeline.stages.assemble import build_dataset
