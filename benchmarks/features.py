@@ -15,12 +15,18 @@ depth and for segmentation).
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
+# Run as a script, this folder is sys.path[0], where benchmarks/pipeline.py would hide the
+# `pipeline` package: the repository root goes first, as in benchmarks/trainer.py.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
 import argparse
 import os
 import tempfile
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 import torch

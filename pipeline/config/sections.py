@@ -137,7 +137,8 @@ class SegmentConfig:
     Thresholds default to the Grounded-SAM-2 local demo's. `fuse_mode: binary` fuses masks
     thresholded at logit 0; `prob` fuses their sigmoid probabilities. The `max_detections`
     highest-scoring boxes per frame are kept (and stored, padded to that K).
-    `detector_size` is Grounding DINO's shortest image edge (None: the processor's, 800).
+    `detector_size` is Grounding DINO's shortest image edge (None: its saved processor's: 800 for
+    the real model, 64 for the smoke models).
     `method: ground_truth` takes the prompt classes' pixels from the source's own segmentation
     (a simulator's `<camera>_segmentation_<kind>`, see `pipeline.features.ground_truth`) instead of
     running the models; the thresholds and `fuse_mode` then do not apply.

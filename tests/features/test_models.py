@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -20,7 +21,14 @@ from pipeline.features.models.grounded_sam2 import (
     resize_uint8_bilinear,
 )
 from pipeline.features.models.loading import SMOKE_MARKER, resolve, resolve_device, weights_sha256
-from pipeline.features.models.tiny import write_tiny_models
+from pipeline.features.models.tiny import (
+    DEPTH_SIZE,
+    DINO_SIZE,
+    SAM2_SIZE,
+    save_segmenter,
+    tiny_segmenter_config,
+    write_tiny_models,
+)
 from pipeline.prompt import Prompt
 
 CPU = torch.device("cpu")
@@ -244,6 +252,42 @@ def test_sam2_matches_transformers_processor_where_torchvision_exists(
     ref = proc.post_process_masks(out.pred_masks, inputs["original_sizes"])[0][:, 0]
     got = sam.segment(frames[:1], [np.asarray(boxes[0], np.float32)])[0]
     assert torch.equal(got > 0, ref)
+
+
+def test_input_sizes_are_the_saved_configs(
+    models: ModelsConfig, frames: np.ndarray, tmp_path: Path
+) -> None:
+    """Each model's input size is what its saved config says (the smoke models' small sides
+    here; 800 / 1024 / 518 for real weights), never a constant of pipeline.features.models."""
+    hw = frames.shape[1:3]  # 48 x 64
+    dino = GroundingDino(resolve(models, "detector"), CPU)
+    enc = dino.processor(images=list(frames), text=[PROMPT] * 3, return_tensors="pt")
+    assert enc["pixel_values"].shape[-2:] == (DINO_SIZE, round(DINO_SIZE * 64 / 48))
+    sized = GroundingDino(resolve(models, "detector"), CPU, shortest_edge=96)  # detector_size
+    enc = sized.processor(images=list(frames[:1]), text=[PROMPT], return_tensors="pt")
+    assert enc["pixel_values"].shape[-2:] == (96, 128)
+    assert len(dino.detect(frames[:1], PROMPT, 0.0, 0.25, 4)) == 1  # one frame: no 1x1 failure
+    depth = DepthAnything(resolve(models, "depth"), CPU)
+    side = depth.preprocess(frames).shape[-2:]
+    assert min(side) == DEPTH_SIZE and side[0] % 14 == side[1] % 14 == 0
+    assert Sam2(resolve(models, "segmenter"), CPU).size == (SAM2_SIZE, SAM2_SIZE)
+
+    other = tmp_path / "segmenter"  # a SAM2 of twice the side: read from its config
+    torch.manual_seed(0)
+    save_segmenter(other, tiny_segmenter_config(2 * SAM2_SIZE))
+    ref = ModelsConfig(segmenter=ModelRef(str(other)))
+    sam = Sam2(resolve(ref, "segmenter"), CPU)
+    assert sam.size == (2 * SAM2_SIZE, 2 * SAM2_SIZE)
+    assert sam.preprocess(frames_nchw(frames, CPU)).shape == (3, 3, *sam.size)
+    box = torch.tensor([[0.0, 0.0, 64.0, 48.0]])
+    torch.testing.assert_close(sam.scale_boxes(box, hw), torch.tensor([[0.0, 0.0, *sam.size]]))
+    masks = sam.segment(frames[:1], [box.numpy()])
+    assert masks[0].shape == (1, *hw)  # low-res logits upsampled to the frame
+    cfg = json.loads((other / "preprocessor_config.json").read_text())
+    cfg["size"] = {"height": SAM2_SIZE, "width": SAM2_SIZE}
+    (other / "preprocessor_config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ModelError, match=rf"size \({SAM2_SIZE}, {SAM2_SIZE}\) does not match"):
+        Sam2(resolve(ref, "segmenter"), CPU)
 
 
 def test_depth_batched_equals_transformers(

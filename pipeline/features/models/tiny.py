@@ -20,10 +20,15 @@ from pipeline.errors import ModelError
 from pipeline.features.models.grounded_sam2 import IMAGENET_MEAN, IMAGENET_STD
 from pipeline.features.models.loading import ROLES, SMOKE_MARKER, Role
 
-SAM2_SIZE = 256  # tiny SAM2 input side (the real model's is 1024)
-DINO_SIZE = 128  # tiny Grounding DINO shortest edge (real: 800); at 64 its coarsest map is
-# 1x1, and GroupNorm refuses a batch of one frame there
-DEPTH_SIZE = 56  # tiny Depth-Anything input (real: 518); a multiple of the patch size 14
+# Input sides, in the saved configs the real processors read (`size` of the image processors,
+# SAM2's `image_size`), sized to the frames they see (64-128 px): the smoke models' time goes to
+# the pipeline around them, not to upsampling frames to the real models' 800 / 1024 / 518 px.
+# The real sizes stay covered by benchmarks/features.py and benchmarks/pipeline.py.
+SAM2_SIZE = 64  # tiny SAM2 square input (real: 1024): a 4x4 image embedding, 16x16 mask logits
+DINO_SIZE = 64  # tiny Grounding DINO shortest edge (real: 800), longest edge twice that
+DINO_D_MODEL = 64  # at 64 px the extra (4th) feature level is 1x1; GroupNorm(32 groups) accepts
+# a one-frame batch there only with >= 2 channels a group
+DEPTH_SIZE = 28  # tiny Depth-Anything input (real: 518); a multiple of the patch size 14
 
 
 def _any(**kwargs: Any) -> dict[str, Any]:
@@ -75,7 +80,7 @@ def tiny_detector_config() -> Any:
     config = GroundingDinoConfig(
         backbone_config=swin,
         text_config=bert,
-        d_model=32,
+        d_model=DINO_D_MODEL,
         encoder_layers=1,
         decoder_layers=2,  # 1 breaks the tying of the per-layer box heads
         encoder_ffn_dim=32,
@@ -113,7 +118,8 @@ def write_detector(out: Path, seed: int) -> None:
     save_detector(out, tiny_detector_config(), DINO_SIZE, DINO_SIZE * 2)
 
 
-def tiny_segmenter_config() -> Any:
+def tiny_segmenter_config(side: int = SAM2_SIZE) -> Any:
+    """A tiny SAM2 whose square input is `side` px (a multiple of 32: four stride-2 stages)."""
     from transformers import (
         Sam2Config,
         Sam2HieraDetConfig,
@@ -122,7 +128,7 @@ def tiny_segmenter_config() -> Any:
         Sam2VisionConfig,
     )
 
-    s = SAM2_SIZE
+    s = side
     hiera = Sam2HieraDetConfig(
         hidden_size=8,
         image_size=[s, s],
