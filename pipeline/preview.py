@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -62,6 +63,15 @@ class Panels:
         return row
 
 
+def ground_truth_channels(attrs: dict[str, Any], kind: str) -> list[str]:
+    """Which of a store's channels came from a simulator's ground truth, not from models: a mask
+    or depth store says so itself, a dataset through its `segment` / `depth` settings."""
+    if kind in ("mask", "depth"):
+        return [kind] if attrs.get(schema.ATTR_GROUND_TRUTH) else []
+    methods = {"mask": attrs.get("segment"), "depth": attrs.get("depth")}
+    return [c for c, m in methods.items() if (m or {}).get("method") == "ground_truth"]
+
+
 class PreviewSource:
     """Finds the RGB, mask and depth arrays behind a store, for one camera."""
 
@@ -82,6 +92,9 @@ class PreviewSource:
             self.notes.append(f"prompt {self.store.attrs['prompt']!r}")
         if self.store.attrs.get(schema.ATTR_SMOKE):
             self.notes.append("SMOKE MODELS - NOT MEANINGFUL")
+        truth = ground_truth_channels(self.store.attrs, kind)
+        if truth:
+            self.notes.append(f"GROUND TRUTH {' + '.join(truth)} (the simulator's)")
 
     def _imported(self, given: Path | None) -> Store | None:
         if given is not None:

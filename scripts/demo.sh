@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # The main job on the embedded default: synthetic sample recordings and tiny offline models ->
 # `dvc repro` (import, depth, masks, datasets for every source and variant) -> a description of
-# every dataset, the variants' status and a preview per variant in previews/.
+# every dataset, the variants' status and a preview per variant in previews/; then the rice
+# variant once more from the simulator's own masks and depth, so there is a picture that means
+# something beside the smoke models' noise.
 # Creates and uses .venv at the repository root.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -29,4 +31,19 @@ mkdir -p previews
 for dataset in data/datasets/*.zarr; do
   s2 preview "$dataset" --out "previews/$(basename "$dataset" .zarr).png"
 done
-echo "demo done: datasets in data/datasets/, previews in previews/ (smoke models: not meaningful)"
+# The sample recordings come from a simulator that knows every pixel's class and distance: the
+# same stages build the rice variant from that ground truth (no model) into data/ground_truth/
+# (not a DVC output; .gitignore covers it), with the variant's prompt from params.yaml.
+gt=data/ground_truth
+mkdir -p "$gt"
+prompt=$(python -c 'import yaml; print(yaml.safe_load(open("params.yaml"))["variants"]["rice"]["prompt"])')
+s2 depth data/imported/scoop_rice.zarr "$gt/scoop_rice_depth.zarr" --method ground_truth --force
+s2 segment data/imported/scoop_rice.zarr "$gt/rice_mask.zarr" --prompt "$prompt" --name rice \
+  --method ground_truth --force
+s2 assemble "$gt/rice.zarr" --imported data/imported/scoop_rice.zarr \
+  --depth "$gt/scoop_rice_depth.zarr" --mask "$gt/rice_mask.zarr" --force
+s2 preview "$gt/rice.zarr" --out previews/rice_ground_truth.png
+models="the models in weights/"
+[ -f weights/detector/s2_smoke_model.json ] && models="smoke models (random weights: noise, by design)"
+echo "demo done: datasets in data/datasets/, previews in previews/"
+echo "look here: previews/rice_ground_truth.png is the simulator's ground truth (the mask outlines the rice and the bowls); previews/rice.png is the same frames through $models"

@@ -19,6 +19,7 @@ from pipeline.errors import ConfigError, StoreError
 from pipeline.execution import LocalExecutor
 from pipeline.features.channels import normalize_depth
 from pipeline.features.ground_truth import GroundTruthEncoder, disparity
+from pipeline.preview import PreviewSource
 from pipeline.samples.hdf5 import write_sample_hdf5
 from pipeline.sources.hdf5 import import_hdf5
 from pipeline.stages.assemble import build_dataset
@@ -150,6 +151,11 @@ def test_same_layout_as_the_model_stores_and_never_passes_for_them(
         )
     ds = Store(gt_stores["dataset"], "dataset")
     assert ds.attrs["segment"]["method"] == ds.attrs["depth"]["method"] == "ground_truth"
+    # A preview says which pictures are the simulator's truth and which the smoke models' noise.
+    for kind, channels in (("depth", "depth"), ("mask", "mask"), ("dataset", "mask + depth")):
+        assert f"GROUND TRUTH {channels} (the simulator's)" in PreviewSource(gt_stores[kind]).notes
+    notes = PreviewSource(root / "m.zarr").notes
+    assert "SMOKE MODELS - NOT MEANINGFUL" in notes and not any("GROUND" in n for n in notes)
     assert ds.attrs["classes"] == ["rice", "bowl"]
     z = ds.array(schema.spatial_semantic_key(CAM))[:]
     np.testing.assert_array_equal(
