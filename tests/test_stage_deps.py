@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+import pytest
+
 from pipeline.samples.hdf5 import write_sample_hdf5
 from scripts import stage_deps
 from tests.conftest import REPO
@@ -55,6 +57,7 @@ def test_closure_follows_lazy_imports_packages_and_the_codec_package() -> None:
     assert {"../transfer.py", "../../trainer/sim.py", "../../pipeline/store/reader.py"} <= transfer
 
 
+@pytest.mark.slow  # dvc repro
 def test_dvc_status_follows_the_closure(tmp_path: Path) -> None:
     repo = make_dvc_repo(tmp_path / "repo", PARAMS)
     write_sample_hdf5(repo / "data/raw/rice.hdf5", instance="rice", demos=2, seed=1, frames=4)

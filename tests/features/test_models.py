@@ -266,7 +266,8 @@ def test_input_sizes_are_the_saved_configs(
     sized = GroundingDino(resolve(models, "detector"), CPU, shortest_edge=96)  # detector_size
     enc = sized.processor(images=list(frames[:1]), text=[PROMPT], return_tensors="pt")
     assert enc["pixel_values"].shape[-2:] == (96, 128)
-    assert len(dino.detect(frames[:1], Prompt.parse(PROMPT), 0.0, 0.25, 4)) == 1  # one frame: no 1x1 failure
+    one = dino.detect(frames[:1], Prompt.parse(PROMPT), 0.0, 0.25, 4)
+    assert len(one) == 1  # one frame: no 1x1 failure
     depth = DepthAnything(resolve(models, "depth"), CPU)
     side = depth.preprocess(frames).shape[-2:]
     assert min(side) == DEPTH_SIZE and side[0] % 14 == side[1] % 14 == 0

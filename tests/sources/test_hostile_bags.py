@@ -37,6 +37,8 @@ from tests.sources.bag_helpers import (
     write_bag,
 )
 
+pytestmark = pytest.mark.slow  # hundreds of damaged bags in three formats
+
 FORMATS = {"ros1": ["none", "lz4"], "sqlite3": ["none", "message"], "mcap": ["none", "storage"]}
 IMPORT = ["--fps", "10", "--image-topic", IMAGE, "--state-topic", STATE, "--action-topic", ACTION]
 

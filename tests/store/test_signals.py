@@ -108,6 +108,7 @@ def _interrupt(case: tuple[str, signal.Signals], src: Path, root: Path) -> dict[
     }
 
 
+@pytest.mark.slow  # a signal at every moment of a run: tens of runs
 def test_signals_at_every_moment_leave_nothing_and_a_rerun_is_identical(
     big_h5: Path, undisturbed: Path, tmp_path: Path
 ) -> None:
