@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 from collections.abc import Mapping
@@ -23,6 +24,7 @@ from tests.conftest import REPO
 
 # The folders dvc.yaml's code deps live in (scripts/stage_deps.py writes them).
 CODE = ("stages", "pipeline", "trainer", "s2-zarr-codecs")
+TIMEOUT = 900  # seconds a command may run (a busy 2-core machine runs it several times slower)
 
 
 def run(
@@ -32,9 +34,24 @@ def run(
     full = dict(os.environ)
     full["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{full.get('PATH', '')}"
     full.update(env or {})
-    res = subprocess.run(
-        list(args), cwd=repo, env=full, capture_output=True, text=True, timeout=600
+    # Its own session, so that a run past the time limit is stopped with everything it started
+    # (a stage script left running holds its output's lock and fails the tests after it).
+    proc = subprocess.Popen(
+        list(args),
+        cwd=repo,
+        env=full,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
     )
+    try:
+        out, err = proc.communicate(timeout=TIMEOUT)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        raise AssertionError(f"{' '.join(args)} ran past {TIMEOUT} s; stopped it") from None
+    res = subprocess.CompletedProcess(list(args), proc.returncode, out, err)
     if check and res.returncode != 0:
         raise AssertionError(f"{' '.join(args)} failed:\n{res.stdout}\n{res.stderr}")
     return res
