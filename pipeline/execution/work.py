@@ -53,7 +53,7 @@ class Executor(Protocol):
     def map(self, task: Task, items: Sequence[WorkItem]) -> Iterator[Result]: ...
 
 
-def plan_items(store: Store, frames_per_task: int, batch: int = 1) -> list[WorkItem]:
+def plan_items(store: Store, frames_per_task: int, batch: int) -> list[WorkItem]:
     """Each episode as one item, or several of at most `frames_per_task` frames (rounded down
     to whole batches of `batch`, one batch at least), each starting a whole number of batches
     after its episode's first frame: the same batches whatever `frames_per_task` is."""
