@@ -19,6 +19,7 @@ stages:
         - pipeline/config/yaml_file.py
         - pipeline/errors.py
         - pipeline/interrupts.py
+        - pipeline/process.py
         - pipeline/prompt.py
         - pipeline/schema.py
         - pipeline/sources/__init__.py
@@ -90,6 +91,7 @@ stages:
         - pipeline/features/models/grounded_sam2.py
         - pipeline/features/models/loading.py
         - pipeline/interrupts.py
+        - pipeline/process.py
         - pipeline/prompt.py
         - pipeline/schema.py
         - pipeline/stages/__init__.py
@@ -147,6 +149,7 @@ stages:
         - pipeline/features/models/grounded_sam2.py
         - pipeline/features/models/loading.py
         - pipeline/interrupts.py
+        - pipeline/process.py
         - pipeline/prompt.py
         - pipeline/schema.py
         - pipeline/stages/__init__.py
@@ -196,6 +199,7 @@ stages:
         - pipeline/features/__init__.py
         - pipeline/features/channels.py
         - pipeline/interrupts.py
+        - pipeline/process.py
         - pipeline/prompt.py
         - pipeline/schema.py
         - pipeline/stages/__init__.py
@@ -238,10 +242,16 @@ stages:
         - pipeline/config/stages.py
         - pipeline/config/yaml_file.py
         - pipeline/errors.py
+        - pipeline/execution/__init__.py
+        - pipeline/execution/executors.py
+        - pipeline/execution/ray_executor.py
+        - pipeline/execution/threads.py
+        - pipeline/execution/work.py
         - pipeline/features/__init__.py
         - pipeline/features/models/__init__.py
         - pipeline/features/models/loading.py
         - pipeline/interrupts.py
+        - pipeline/process.py
         - pipeline/prompt.py
         - pipeline/schema.py
         - pipeline/stages/__init__.py
@@ -302,6 +312,11 @@ stages:
         - pipeline/config/stages.py
         - pipeline/config/yaml_file.py
         - pipeline/errors.py
+        - pipeline/execution/__init__.py
+        - pipeline/execution/executors.py
+        - pipeline/execution/ray_executor.py
+        - pipeline/execution/threads.py
+        - pipeline/execution/work.py
         - pipeline/features/__init__.py
         - pipeline/features/channels.py
         - pipeline/features/encoder.py
@@ -310,6 +325,7 @@ stages:
         - pipeline/features/models/grounded_sam2.py
         - pipeline/features/models/loading.py
         - pipeline/interrupts.py
+        - pipeline/process.py
         - pipeline/prompt.py
         - pipeline/schema.py
         - pipeline/stages/__init__.py

@@ -34,7 +34,7 @@ variants:               # a variant = a source seen through a prompt
   rice: {source: scoop_rice, prompt: "rice. bowl."}
   cereal: {source: scoop_cereal, prompt: "cereal. bowl."}
 
-ray: {address: null, num_gpus_per_actor: 0, actors: 1}   # null: local, or RAY_ADDRESS
+ray: {address: null, num_gpus_per_actor: 0, actors: null}   # address null: local, or RAY_ADDRESS; actors null: one per CPU
 
 # train@<name> -> models/<name>/, evaluate@<name> -> metrics/<name>/. An experiment names its
 # variant and holds two dicts, each only what differs from the defaults (the paper's recipe,

@@ -10,8 +10,12 @@ Reads `variants.<VARIANT>`; as `s2 assemble` does. Errors are one line on stderr
 
 import sys
 
-from pipeline.stages.assemble import STAGE
-from pipeline.stages.runner import main
+from pipeline.process import prepare_process
+
+prepare_process()  # OpenMP reads its settings once, when torch starts: before it does
+
+from pipeline.stages.assemble import STAGE  # noqa: E402
+from pipeline.stages.runner import main  # noqa: E402
 
 if __name__ == "__main__":
     sys.exit(main(STAGE, doc=__doc__))

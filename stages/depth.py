@@ -9,8 +9,12 @@ Reads `depth.*`, the depth model (`models.depth`, `models.dir`) and `ray.*`; run
 
 import sys
 
-from pipeline.stages.depth import STAGE
-from pipeline.stages.runner import main
+from pipeline.process import prepare_process
+
+prepare_process()  # OpenMP reads its settings once, when torch starts: before it does
+
+from pipeline.stages.depth import STAGE  # noqa: E402
+from pipeline.stages.runner import main  # noqa: E402
 
 if __name__ == "__main__":
     sys.exit(main(STAGE, doc=__doc__))

@@ -10,8 +10,12 @@ Errors are one line on stderr, exit status 2 (pipeline/stages/runner.py).
 
 import sys
 
-from pipeline.stages.runner import main
-from trainer.stages.evaluate import EVALUATE_STAGE
+from pipeline.process import prepare_process
+
+prepare_process()  # OpenMP reads its settings once, when torch starts: before it does
+
+from pipeline.stages.runner import main  # noqa: E402
+from trainer.stages.evaluate import EVALUATE_STAGE  # noqa: E402
 
 if __name__ == "__main__":
     sys.exit(main(EVALUATE_STAGE, doc=__doc__))

@@ -8,8 +8,12 @@ Reads `sources.<SOURCE>` and runs the importer of its kind (HDF5 file or bags), 
 
 import sys
 
-from pipeline.stages.importing import STAGE
-from pipeline.stages.runner import main
+from pipeline.process import prepare_process
+
+prepare_process()  # OpenMP reads its settings once, when torch starts: before it does
+
+from pipeline.stages.importing import STAGE  # noqa: E402
+from pipeline.stages.runner import main  # noqa: E402
 
 if __name__ == "__main__":
     sys.exit(main(STAGE, doc=__doc__))

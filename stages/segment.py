@@ -9,8 +9,12 @@ Ray, as `s2 segment` does. Errors are one line on stderr, exit status 2 (pipelin
 
 import sys
 
-from pipeline.stages.runner import main
-from pipeline.stages.segment import STAGE
+from pipeline.process import prepare_process
+
+prepare_process()  # OpenMP reads its settings once, when torch starts: before it does
+
+from pipeline.stages.runner import main  # noqa: E402
+from pipeline.stages.segment import STAGE  # noqa: E402
 
 if __name__ == "__main__":
     sys.exit(main(STAGE, doc=__doc__))

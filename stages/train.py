@@ -12,8 +12,12 @@ summary to --metrics and the loss log to --plot. Errors are one line on stderr, 
 
 import sys
 
-from pipeline.stages.runner import main
-from trainer.stages.train import TRAIN_STAGE
+from pipeline.process import prepare_process
+
+prepare_process()  # OpenMP reads its settings once, when torch starts: before it does
+
+from pipeline.stages.runner import main  # noqa: E402
+from trainer.stages.train import TRAIN_STAGE  # noqa: E402
 
 if __name__ == "__main__":
     sys.exit(main(TRAIN_STAGE, doc=__doc__))

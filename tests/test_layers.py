@@ -15,7 +15,7 @@ from tests.conftest import REPO
 # Lowest first; a module may import its own layer and lower ones (DESIGN.md's table).
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("base", ("pipeline/__init__.py", "pipeline/errors.py", "pipeline/schema.py",
-              "pipeline/interrupts.py", "pipeline/prompt.py")),
+              "pipeline/interrupts.py", "pipeline/prompt.py", "pipeline/process.py")),
     ("config", ("pipeline/config/",)),
     ("store", ("pipeline/store/",)),
     ("sources, samples, features", ("pipeline/sources/", "pipeline/samples/",

@@ -21,8 +21,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
+from pipeline.execution.threads import ThreadGovernor
 from pipeline.store import Store
 from pipeline.store.reader import check_recorded
 from trainer.checkpoint import checkpoint_path, load_checkpoint
@@ -52,23 +54,31 @@ def evaluate_set(
     seed: int = 0,
     desc: str = "",
     progress: bool = False,
+    threads: int | None = None,
 ) -> tuple[dict[str, Any], list[float]]:
-    """(metrics, mse per executed step) of the policy's chunks on up to `max_windows` windows."""
+    """(metrics, mse per executed step) of the policy's chunks on up to `max_windows` windows;
+    torch on `threads` threads (None: measured, at most the caller's count)."""
     n = len(windows)
     k = n if max_windows is None else min(n, max_windows)
     rows = np.unique(np.linspace(0, n - 1, k).round().astype(np.int64))
     policy.reset(seed)
     sq, sq_units = [], []
     bar = tqdm(total=len(rows), desc=desc, unit="window", disable=not progress)
-    for start in range(0, len(rows), BATCH):
-        batch = windows.batch(rows[start : start + BATCH])
-        pred = policy.executed(policy.act(batch.images, batch.lowdim))
-        true = policy.executed(batch.action)
-        sq.append(((pred - true) ** 2).numpy())
-        inverse = policy.normalizer.action.inverse
-        sq_units.append(((inverse(pred) - inverse(true)) ** 2).numpy())
-        bar.update(len(batch.action))
-    bar.close()
+    before = torch.get_num_threads()
+    governor = ThreadGovernor(before, fixed=threads)
+    try:
+        for start in range(0, len(rows), BATCH):
+            batch = windows.batch(rows[start : start + BATCH])
+            with governor.step(len(batch.action)):
+                pred = policy.executed(policy.act(batch.images, batch.lowdim))
+            true = policy.executed(batch.action)
+            sq.append(((pred - true) ** 2).numpy())
+            inverse = policy.normalizer.action.inverse
+            sq_units.append(((inverse(pred) - inverse(true)) ** 2).numpy())
+            bar.update(len(batch.action))
+    finally:
+        torch.set_num_threads(before)
+        bar.close()
     err, err_units = np.concatenate(sq), np.concatenate(sq_units)  # (W, steps, A)
     metrics = {
         "mse": float(err.mean()),
@@ -133,6 +143,7 @@ def evaluate(
     plots: Path | None = None,
     progress: bool = False,
     device: str = "cpu",
+    threads: int | None = None,
 ) -> EvalReport:
     """Evaluate a checkpoint on the variants' datasets named in `datasets` (its own variant:
     the held-out episodes; the others: all), writing metrics JSON to `out` and per-step CSVs
@@ -151,6 +162,7 @@ def evaluate(
             max_windows=max_windows,
             desc=f"evaluate {state['experiment']} on {name}",
             progress=progress,
+            threads=threads,
         )
     if out is not None:
         result = {**report.sets, "inference_steps": policy.inference_steps}

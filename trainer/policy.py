@@ -31,9 +31,11 @@ from pipeline.config import (
     DepthConfig,
     ModelRef,
     ModelsConfig,
+    RayConfig,
     SegmentConfig,
     parse_section,
 )
+from pipeline.execution.threads import model_threads, torch_threads
 from pipeline.features.channels import spatial_semantic, stored_depth, stored_mask
 from pipeline.features.encoder import SpatialSemanticEncoder
 from pipeline.features.models.loading import ROLES, Role, resolve_device
@@ -186,7 +188,12 @@ class S2Policy:
         a simulator names each instance's granules)."""
         if self.encoder is None or self.prompt is None:
             raise RuntimeError("this S2Policy was loaded with features=False")
-        parsed = Prompt.parse(prompt) if prompt else self.prompt
+        # The stages' thread rule (default 1), so a frame's features are a dataset's bits.
+        with torch_threads(model_threads(RayConfig())):
+            return self._encode(frames, Prompt.parse(prompt) if prompt else self.prompt)
+
+    def _encode(self, frames: np.ndarray, parsed: Prompt) -> np.ndarray:
+        assert self.encoder is not None
         if self.obs == ["mask", "depth"]:
             return self.encoder.observation(frames, parsed)
         # One channel: compute only it, quantised as the stores do.

@@ -27,7 +27,9 @@ from diffusers.training_utils import EMAModel
 from tqdm import tqdm
 
 from pipeline.config import ExperimentConfig, check_experiment, to_dict
+from pipeline.config.experiments import WHERE
 from pipeline.errors import ConfigError
+from pipeline.execution.threads import ThreadGovernor
 from pipeline.features.models.loading import resolve_device
 from trainer.checkpoint import FILENAME, CheckpointError, load_checkpoint, save_checkpoint
 from trainer.data import ExperimentData
@@ -140,8 +142,8 @@ class Trainer:
 
     def resume(self, path: Path) -> None:
         state = load_checkpoint(path)
-        mine = {k: v for k, v in to_dict(self.cfg).items() if k != "device"}
-        theirs = {k: v for k, v in state["config"].items() if k != "device"}
+        mine = {k: v for k, v in to_dict(self.cfg).items() if k not in WHERE}
+        theirs = {k: v for k, v in state["config"].items() if k not in WHERE}
         if mine != theirs or state["data"]["split"] != self.record["split"]:
             diff = sorted(k for k in mine if mine[k] != theirs.get(k)) or ["data split"]
             raise CheckpointError(
@@ -177,36 +179,48 @@ class Trainer:
 
     def run(self, out: Path, *, until: int | None = None, progress: bool = False) -> None:
         """Train from the current step to `steps` (or `until`), saving to `out`/checkpoint.pt."""
-        cfg, train = self.cfg, self.data.train
+        cfg = self.cfg
         stop = min(cfg.steps, until if until is not None else cfg.steps)
         every = max(1, cfg.steps // LOG_POINTS)
         losses: list[float] = []
         self.net.train()
+        # The caller's count is the most it may use (a test or OMP_NUM_THREADS=1 keeps 1).
+        before = torch.get_num_threads()
+        governor = ThreadGovernor(before, fixed=cfg.threads)
         bar = tqdm(total=stop, initial=self.step, desc=f"train {self.name}", disable=not progress)
-        while self.step < stop:
-            seed = step_seed(cfg.seed, self.step)
-            rows = np.random.default_rng(seed).integers(0, len(train), cfg.batch_size)
-            loss = self.loss(train.batch(rows), torch.Generator().manual_seed(seed))
-            self.opt.zero_grad(set_to_none=True)
-            loss.backward()
-            self.opt.step()
-            self.lr.step()
-            self.ema.step(self.net.parameters())
-            self.step += 1
-            losses.append(loss.item())
-            bar.update(1)
-            if self.step % every == 0 or self.step == cfg.steps:
-                row = {"step": float(self.step), "loss": float(np.mean(losses))}
-                row["lr"] = float(self.lr.get_last_lr()[0])
-                if self.data.held_out is not None:
-                    row["val_loss"] = self.val_loss(self.data.held_out)
-                self.log.append(row)
-                bar.set_postfix(loss=f"{row['loss']:.4f}")
-                losses = []
-            if self.step % SAVE_EVERY == 0 and self.step < stop:
-                save_checkpoint(self.state(), out / FILENAME)
-        bar.close()
+        try:
+            while self.step < stop:
+                with governor.step():
+                    losses.append(self.train_step())
+                bar.update(1)
+                if self.step % every == 0 or self.step == cfg.steps:
+                    row = {"step": float(self.step), "loss": float(np.mean(losses))}
+                    row["lr"] = float(self.lr.get_last_lr()[0])
+                    if self.data.held_out is not None:
+                        row["val_loss"] = self.val_loss(self.data.held_out)
+                    self.log.append(row)
+                    bar.set_postfix(loss=f"{row['loss']:.4f}", threads=governor.threads)
+                    losses = []
+                if self.step % SAVE_EVERY == 0 and self.step < stop:
+                    save_checkpoint(self.state(), out / FILENAME)
+        finally:
+            torch.set_num_threads(before)
+            bar.close()
+        log.debug("train %s: torch threads %s", self.name, governor.describe())
         save_checkpoint(self.state(), out / FILENAME)
+
+    def train_step(self) -> float:
+        """One optimiser step on the step's own batch and noise (both from its seed)."""
+        seed = step_seed(self.cfg.seed, self.step)
+        rows = np.random.default_rng(seed).integers(0, len(self.data.train), self.cfg.batch_size)
+        loss = self.loss(self.data.train.batch(rows), torch.Generator().manual_seed(seed))
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        self.lr.step()
+        self.ema.step(self.net.parameters())
+        self.step += 1
+        return loss.item()
 
 
 def write_log(rows: list[dict[str, float]], path: Path) -> None:

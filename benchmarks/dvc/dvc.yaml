@@ -36,6 +36,7 @@ stages:
         - ../../pipeline/features/models/grounded_sam2.py
         - ../../pipeline/features/models/loading.py
         - ../../pipeline/interrupts.py
+        - ../../pipeline/process.py
         - ../../pipeline/prompt.py
         - ../../pipeline/samples/__init__.py
         - ../../pipeline/samples/hdf5.py

@@ -15,6 +15,7 @@ from collections.abc import Sequence
 from pipeline import __version__, interrupts
 from pipeline.cli import bags, core, models, stages
 from pipeline.cli.options import Groups
+from pipeline.process import prepare_process
 
 GROUPS = (core, bags, models, stages)
 
@@ -41,6 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    prepare_process()  # before any command starts torch
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s: %(message)s")

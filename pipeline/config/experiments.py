@@ -65,6 +65,12 @@ class ExperimentConfig:
     inference_steps: int = field(default=16, metadata={**EVALUATE, "range": (1, 100)})
     eval_windows: int | None = field(default=256, metadata={**EVALUATE, "range": (1, None)})
     device: str = "auto"  # top level, where not what: no stage lists it (auto: CUDA if present)
+    # torch threads for training and evaluation on the CPU; None: measured as it runs
+    # (pipeline.execution.threads.ThreadGovernor); a number pins it (bit-exact reruns).
+    threads: int | None = field(default=None, metadata={"range": (1, 1024)})
+
+
+WHERE = ("device", "threads")  # top-level keys that say where and how, not what is trained
 
 
 HOME: dict[str, str | None] = {

@@ -169,22 +169,25 @@ class VariantConfig:
 class RayConfig:
     """Where and how the models run (not what they compute, so no stage lists these keys).
 
-    `address` null: a local Ray instance, unless RAY_ADDRESS names a running cluster. Each of
-    `actors` actors holds one copy of the model and reserves `cpus_per_actor` CPUs and
-    `num_gpus_per_actor` GPUs; Ray would then run torch on `cpus_per_actor` threads, so the
-    thread count is set explicitly: `threads_per_actor` (null: the node's cores / actors).
-    Episodes are cut into tasks of at most `frames_per_task` frames, which bounds memory.
-    `enabled: false` runs the models in the stage's own process instead (no Ray start-up: small
-    jobs, laptops, tests); the stores are the same bytes either way (same batches, same
-    thread rule: `pipeline.execution.threads.model_threads`).
+    `address` null: a local Ray instance, unless RAY_ADDRESS names a running cluster. Each actor
+    holds one copy of the model, reserves `cpus_per_actor` CPUs and `num_gpus_per_actor` GPUs,
+    and runs torch on `threads_per_actor` threads (default 1: the frames are shared among
+    actors, not each op among threads, which keeps a store's bytes independent of the actor
+    count and degrades gently on a busy machine; docs/DESIGN.md, "Threads"). `actors` null:
+    as many as the cluster's CPUs (or GPUs) allow, one per `cpus_per_actor`
+    (`num_gpus_per_actor`), at most one per work item. Episodes are cut into tasks of at most
+    `frames_per_task` frames, which bounds memory. `enabled: false` runs the models in the
+    stage's own process instead (no Ray start-up: small jobs, laptops, tests); the stores are
+    the same bytes either way (same batches, same thread rule:
+    `pipeline.execution.threads.model_threads`).
     """
 
     enabled: bool = True
     address: str | None = None
     num_gpus_per_actor: float = field(default=0, metadata={"range": (0.0, None)})
-    actors: int = field(default=1, metadata={"range": (1, 1024)})
+    actors: int | None = field(default=None, metadata={"range": (1, 1024)})
     cpus_per_actor: float = field(default=1.0, metadata={"range": (0.0, 1024.0)})
-    threads_per_actor: int | None = field(default=None, metadata={"range": (1, 1024)})
+    threads_per_actor: int | None = field(default=1, metadata={"range": (1, 1024)})
     frames_per_task: int = field(default=64, metadata={"range": (1, 100000)})
 
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 import os
 import re
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -31,6 +31,7 @@ from pipeline.config import RayConfig
 from pipeline.errors import S2Error
 from pipeline.execution.threads import model_threads
 from pipeline.execution.work import Result, Task, WorkItem
+from pipeline.process import openmp_env
 
 log = logging.getLogger(__name__)
 
@@ -87,7 +88,7 @@ class RayExecutor:
 
         if ray.is_initialized():  # e.g. a caller's session: theirs to shut down
             return self
-        env = dict(_QUIET)
+        env = {**_QUIET, **openmp_env()}  # before torch starts in the actor
         env.update({k: os.environ[k] for k in (FAULT_ITEM, FAULT_DIR) if k in os.environ})
         try:
             ray.init(
@@ -123,6 +124,12 @@ class RayExecutor:
         """torch threads per actor: the rule a local run follows too (`model_threads`)."""
         return model_threads(self.cfg)
 
+    def actors(self, items: int) -> int:
+        """The pool's size for `items` work items, from the cluster Ray reports now."""
+        import ray
+
+        return pool_size(self.cfg, ray.cluster_resources(), items)
+
     def map(self, task: Task, items: Sequence[WorkItem]) -> Iterator[Result]:
         import ray
         from ray.data import ActorPoolStrategy, DataContext
@@ -138,6 +145,14 @@ class RayExecutor:
         rows = ray.data.from_items(
             [{"index": i} for i in range(len(items))], override_num_blocks=len(items)
         )
+        actors = self.actors(len(items))
+        log.info(
+            "Ray: %d actor(s), each %g CPU, %g GPU, %d torch thread(s)",
+            actors,
+            self.cfg.cpus_per_actor,
+            self.cfg.num_gpus_per_actor,
+            self.threads(),
+        )
         extra: dict[str, Any] = {}
         if self.cfg.num_gpus_per_actor:
             extra["num_gpus"] = self.cfg.num_gpus_per_actor
@@ -147,7 +162,7 @@ class RayExecutor:
             batch_size=1,
             batch_format="numpy",
             compute=ActorPoolStrategy(
-                size=self.cfg.actors,
+                size=actors,
                 max_concurrent_calls_per_actor=2,
                 enable_true_multi_threading=True,
             ),
@@ -166,6 +181,21 @@ class RayExecutor:
             raise
         except Exception as exc:  # RayTaskError, ActorDiedError, ... around the real cause
             raise _user_error(exc) from None
+
+
+def pool_size(cfg: RayConfig, resources: Mapping[str, float], items: int) -> int:
+    """`ray.actors`, or when null as many actors as the cluster's CPUs and GPUs fit (one per
+    `cpus_per_actor` and `num_gpus_per_actor`); never more than there are work items."""
+    if cfg.actors is not None:
+        wanted = cfg.actors
+    else:
+        fits = [
+            int((resources.get(name, 0.0) + 1e-9) // each)
+            for name, each in (("CPU", cfg.cpus_per_actor), ("GPU", cfg.num_gpus_per_actor))
+            if each > 0
+        ]
+        wanted = min(fits) if fits else 1
+    return max(1, min(wanted, items))
 
 
 def _user_error(exc: BaseException) -> S2Error:

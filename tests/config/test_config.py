@@ -154,7 +154,7 @@ def _with(exp: object) -> dict[str, object]:
         ),
         (
             {"variant": "v", "trian": {}, "train": {}, "eval": {}},
-            "unknown key experiments.e.trian (known keys: variant, device, train, eval)",
+            "unknown key experiments.e.trian (known keys: variant, device, threads, train, eval)",
         ),
         (
             {"variant": "v", "train": {}},

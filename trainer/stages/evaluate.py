@@ -35,6 +35,7 @@ def evaluate_experiment(
         plots=plots,
         progress=progress,
         device=exp.device,
+        threads=exp.threads,
     )
 
 
