@@ -33,7 +33,8 @@ def hdf5_expected(src: str, store: str) -> dict[str, Any]:
         demos = sorted((int(m[1]), n) for n in data if (m := DEMO.fullmatch(n)))
         names = [n for _, n in demos]
         obs0 = data[names[0]]["obs"]
-        keys = sorted(obs0.keys())
+        # Groups under obs/ (Isaac Lab Mimic's datagen_info) are not imported by default.
+        keys = sorted(k for k in obs0 if isinstance(obs0.get(k), h5py.Dataset))
         expected: dict[str, np.ndarray] = {}
         for key in keys:
             parts = [np.asarray(data[n]["obs"][key][()]) for n in names]

@@ -57,6 +57,7 @@ stages:
         - ../../pipeline/sources/bags/resample.py
         - ../../pipeline/sources/bags/streams.py
         - ../../pipeline/sources/digest.py
+        - ../../pipeline/sources/filetype.py
         - ../../pipeline/sources/hdf5/__init__.py
         - ../../pipeline/sources/hdf5/access.py
         - ../../pipeline/sources/hdf5/importer.py

@@ -86,8 +86,9 @@ def _add_import_bags(groups: Groups) -> None:
     p.add_argument(
         "--joint-names",
         metavar="A,B,...",
-        help="JointState order (default: as in the first message); messages lacking any "
-        "of these joints are skipped",
+        help="JointState order, and the names of unnamed joints in the order they are "
+        "published (default: as in the first message); messages lacking any of these joints "
+        "are skipped",
     )
     p.add_argument("--clock", choices=["header", "log"], default="header", help="clock to align on")
     p.add_argument(
@@ -170,7 +171,8 @@ def _add_sample_bags(groups: Groups) -> None:
 def config_from_args(args: argparse.Namespace) -> BagSourceConfig:
     """The BagSourceConfig the options describe (`path` names the first input, for the record),
     validated exactly as a `kind: bags` source of params.yaml: one set of ranges and defaults."""
-    joints = [j.strip() for j in args.joint_names.split(",")] if args.joint_names else None
+    given = args.joint_names  # "" is an empty list, refused as params.yaml's `[]` is
+    joints = None if given is None else [j.strip() for j in given.split(",")] if given else []
     section = {
         "kind": "bags",
         "path": str(args.paths[0]),

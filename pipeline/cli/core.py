@@ -37,13 +37,15 @@ def _add_import_hdf5(groups: Groups) -> None:
         "--camera",
         action="append",
         metavar="KEY",
-        help="obs key of a camera to import (repeatable; default: every obs/*_image)",
+        help="obs key of a camera to import (repeatable; default: every uint8 (T,H,W,3) obs key)",
     )
     p.add_argument(
         "--lowdim",
         action="append",
         metavar="KEY",
-        help="obs key of a low-dim observation (repeatable; default: every other obs key)",
+        help="obs key of a low-dim observation or map, or the path of a dataset inside obs "
+        "groups, e.g. datagen_info/eef_pose/franka, stored as datagen_info.eef_pose.franka "
+        "(repeatable; default: every other obs key, obs groups left out)",
     )
     p.add_argument("--filter-key", metavar="K", help="import only the demos of mask/K")
     add_storage_options(p)

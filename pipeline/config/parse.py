@@ -1,9 +1,10 @@
 """Checking plain data (params.yaml's, or built from command-line options) against the sections.
 
 One walk over the annotations of `pipeline.config.sections` does it all: types, `Literal`
-choices, tagged unions (`kind`), `range` metadata, required keys and unknown ones, each error
-a `ConfigError` naming the key's dotted path. `load_params` validates the whole file up front,
-so a misspelt key, a wrong type or a missing required key fails before any stage does work.
+choices, tagged unions (`kind`), `range` and `names` metadata, required keys and unknown ones,
+each error a `ConfigError` naming the key's dotted path. `load_params` validates the whole file
+up front, so a misspelt key, a wrong type or a missing required key fails before any stage
+does work.
 An experiment is the one nested exception: params.yaml splits it into `train` and `eval`
 dicts for DVC (see `pipeline.config.experiments`), which are merged into its flat dataclass.
 """
@@ -163,6 +164,7 @@ def _build(cls: Any, value: Any, where: str, label: Label | None = None) -> Any:
         if name in value:
             kwargs[name] = _convert(hints[name], value[name], path)
             _check_range(f, kwargs[name], path)
+            _check_names(f, kwargs[name], path)
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise ConfigError(f"missing required key {path}")
     return cls(**kwargs)
@@ -218,6 +220,20 @@ def _check_range(f: dataclasses.Field[Any], value: Any, path: str) -> None:
     if (low is not None and value < low) or (high is not None and value > high):
         span = f"at least {low}" if high is None else f"between {low} and {high}"
         raise ConfigError(f"{path} is {short(value)}; it must be {span}")
+
+
+def _check_names(f: dataclasses.Field[Any], value: Any, path: str) -> None:
+    """A list declared with field metadata `names: True` names things by position (joints):
+    at least one, none empty, none twice."""
+    if not f.metadata.get("names") or value is None:
+        return
+    if not value:
+        raise ConfigError(f"{path} is an empty list; name at least one, or leave it out")
+    if blank := [i for i, v in enumerate(value) if not v.strip()]:
+        raise ConfigError(f"{path} holds an empty name (item {blank[0] + 1} of {len(value)})")
+    if len(set(value)) != len(value):
+        twice = next(v for v in value if value.count(v) > 1)
+        raise ConfigError(f"{path} names {short(twice)} twice")
 
 
 def flag(name: str) -> str:

@@ -64,8 +64,9 @@ class Hdf5SourceConfig:
 
     kind: Literal["hdf5"]
     path: str
-    cameras: list[str] | None = None  # None: every obs/*_image key
-    lowdim: list[str] | None = None  # None: every other obs/* key
+    cameras: list[str] | None = None  # None: every uint8 (T,H,W,3) obs key
+    # None: every other obs key (groups under obs/ left out); `a/b/c`: a dataset inside groups
+    lowdim: list[str] | None = None
     filter_key: str | None = None  # import only this mask/<key> subset
     on_nonfinite: Literal["fail", "keep"] = "fail"  # NaN / inf in actions or obs: refuse, or keep
     storage: StorageConfig = StorageConfig()  # how the camera frames are stored
@@ -89,7 +90,9 @@ class BagSourceConfig:
     # "position+orientation" (Pose[Stamped]), "data" (Float64MultiArray). None: by type.
     state_field: str | None = None
     action_field: str | None = None
-    joint_names: list[str] | None = None  # JointState order; None: as in the first message
+    joint_names: list[str] | None = field(
+        default=None, metadata={"names": True}
+    )  # JointState order (and the names of unnamed joints); None: as in the first message
     size: str | None = None  # output image size "HxW"; None: as recorded
     clock: Literal["header", "log"] = "header"  # align on header stamps or on log time
     tolerance: float = field(

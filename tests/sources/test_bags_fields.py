@@ -106,11 +106,18 @@ def test_joint_names_order_fields_and_partial_messages(tmp_path):
         import_bags(c3, tmp_path / "p.zarr", inputs=[tmp_path / "j"])
 
 
-def test_joint_state_without_names_is_positional():
-    vec = Vector("state", None, None)
-    assert list(vec._by_joint([], np.array([1.0, 2.0]))) == [1.0, 2.0]
-    assert vec.joints == ["joint0", "joint1"]
-    assert vec._by_joint(["a"], np.array([1.0])) is None  # named messages do not mix in
+def test_joint_state_names_that_cannot_order_values_are_refused():
+    with pytest.raises(SourceError, match=r"^w: a JointState message lists no joint names"):
+        Vector("state", None, None)._by_joint([], np.array([1.0, 2.0]), "w")
+    with pytest.raises(SourceError, match=r"names the joint 'a' twice"):
+        Vector("state", None, None)._by_joint(["a", "b", "a"], np.zeros(3), "w")
+    with pytest.raises(SourceError, match=r"an empty joint name \(\['a', ' '\]\)"):
+        Vector("state", None, None)._by_joint(["a", " "], np.zeros(2), "w")
+    # joint_names names the joints of unnamed messages, in the order they are published
+    vec = Vector("state", None, ["b", "a"])
+    assert list(vec._by_joint([], np.array([1.0, 2.0]), "w")) == [1.0, 2.0]
+    assert list(vec._by_joint(["a", "b"], np.array([1.0, 2.0]), "w")) == [2.0, 1.0]
+    assert vec._by_joint([], np.array([1.0]), "w") is None  # one value for two joints: skipped
 
 
 @pytest.mark.parametrize("fmt", ["ros1", "mcap"])

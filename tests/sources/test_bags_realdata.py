@@ -118,7 +118,7 @@ def test_real_kuka_joint_states_and_compressed_chunks(tmp_path):
         conn = r.connections[0]
         leaves = vec.plan(r.typestore.fielddefs, conn.msgtype, "kuka")
         raw = next(r.messages())[2]
-        values = vec.extract(r.deserialize(raw, conn.msgtype), leaves)
+        values = vec.extract(r.deserialize(raw, conn.msgtype), leaves, "kuka")
     assert values is not None and len(values) == 14 and vec.joints[0] == "lwr_arm_0_joint"
     fails(
         [_real("ros1", "kuka_lwr_joint_states.bag")],
@@ -150,7 +150,7 @@ def test_real_custom_types_talker_bare_db3_and_idl(tmp_path):
             vec = Vector("state", "int32_value+float64_value", None)
             leaves = vec.plan(r.typestore.fielddefs, conn.msgtype, "cdr")
             msg = r.deserialize(next(r.messages([conn]))[2], conn.msgtype)
-            np.testing.assert_array_equal(vec.extract(msg, leaves), [123, 0.0])
+            np.testing.assert_array_equal(vec.extract(msg, leaves, "cdr"), [123, 0.0])
     talker = _real("ros2_sqlite3", "rosbag2_talker")
     info = {t["topic"]: t["count"] for t in bag_info([talker])[0]["topics"]}
     assert info == {"/parameter_events": 0, "/rosout": 10, "/topic": 10}

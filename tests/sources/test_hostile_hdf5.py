@@ -12,13 +12,16 @@ fuzz worker (tests/fuzz.py); the totals are printed at the end of the run.
 from __future__ import annotations
 
 import json
+import os
 import shutil
-from collections.abc import Callable
+import socket
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
+import zarr
 
 from tests.fuzz import Pool, Tally, call_job, cli_job, damaged_copies, verdict
 
@@ -279,3 +282,139 @@ def test_damaged_hdf5_files(tmp_path: Path, fuzz_pool: Pool, compression: str | 
     tally.record()
     assert not tally.failures, "\n".join(tally.failures)
     assert tally.counts["exact imports"] >= 3 and tally.counts["clean refusals"] >= 10
+
+
+# ---------------------------------------------------------------------------------------------
+# Arrays named as cameras (`*_image`, `*_rgb`) whose data is not RGB uint8 (T, H, W, 3)
+
+NOT_RGB: dict[str, Callable[[np.random.Generator, int], np.ndarray]] = {
+    "rgba": lambda rng, n: rng.integers(0, 256, (n, 6, 6, 4), np.uint8),
+    "gray_hw1": lambda rng, n: rng.integers(0, 256, (n, 6, 6, 1), np.uint8),
+    "gray_hw": lambda rng, n: rng.integers(0, 256, (n, 6, 6), np.uint8),
+    "two_channels": lambda rng, n: rng.integers(0, 256, (n, 6, 6, 2), np.uint8),
+    "five_channels": lambda rng, n: rng.integers(0, 256, (n, 6, 6, 5), np.uint8),
+    "channels_first": lambda rng, n: rng.integers(0, 256, (n, 3, 6, 7), np.uint8),
+    "float32_rgb": lambda rng, n: rng.random((n, 6, 6, 3), np.float32),
+    "float64_rgba": lambda rng, n: rng.random((n, 6, 6, 4)),
+    "uint16_rgb": lambda rng, n: rng.integers(0, 65536, (n, 6, 6, 3), np.uint16),
+    "int8_rgb": lambda rng, n: rng.integers(-128, 128, (n, 6, 6, 3), np.int8),
+    "bool_rgb": lambda rng, n: rng.random((n, 6, 6, 3)) > 0.5,
+    "rgb_5d": lambda rng, n: rng.integers(0, 256, (n, 6, 6, 3, 1), np.uint8),
+    "flat_pixels": lambda rng, n: rng.integers(0, 256, (n, 108), np.uint8),
+}
+LENGTHS = {"demo_1": 5, "demo_2": 4, "demo_3": 6}  # as _base writes them
+
+
+def _add_obs(key: str, make: Callable[[np.random.Generator, int], np.ndarray]) -> Edit:
+    def edit(f: h5py.File) -> None:
+        rng = np.random.default_rng(len(key))
+        for demo, n in LENGTHS.items():
+            f[f"data/{demo}/obs"].create_dataset(key, data=make(rng, n))
+
+    return edit
+
+
+def test_camera_named_arrays_that_are_not_rgb(tmp_path: Path, fuzz_pool: Pool) -> None:
+    """Refused when an import would take them by default (as maps, silently), whatever else
+    is chosen; imported as they are when --lowdim names them."""
+    base = _base(tmp_path / "base.hdf5", compression=None)
+    variants: list[tuple[str, Path, str, list[str]]] = []
+    for suffix in ("_image", "_rgb"):
+        key = f"frontview{suffix}"
+        for kind, make in NOT_RGB.items():
+            path = _edited(base, tmp_path / "edited", f"{kind}{suffix}", _add_obs(key, make))
+            variants.append((f"{kind}{suffix}", path, key, []))
+            if kind in ("rgba", "float32_rgb"):
+                variants.append(
+                    (f"{kind}{suffix} --camera", path, key, ["--camera", "agentview_image"])
+                )
+                variants.append((f"{kind}{suffix} --lowdim", path, key, ["--lowdim", key]))
+    outs = [tmp_path / "out" / str(i) / "o.zarr" for i in range(len(variants))]
+    for o in outs:
+        o.parent.mkdir(parents=True)
+    results = fuzz_pool.map(
+        [
+            cli_job("import", "hdf5", p, o, *extra)
+            for (_, p, _, extra), o in zip(variants, outs, strict=True)
+        ]
+    )
+    tally = Tally("hdf5 not rgb")
+    for (name, path, key, extra), out, result in zip(variants, outs, results, strict=True):
+        kind = verdict(result, out)
+        tally.add(name, kind, result)
+        wanted = "imported" if "--lowdim" in extra else "refused"
+        if kind != wanted:
+            tally.failures.append(f"{tally.family}/{name}: {kind}, expected {wanted}")
+        elif (
+            kind == "refused"
+            and f"obs/{key} in demo_1 is named as a camera but is" not in result["stderr"]
+        ):
+            tally.failures.append(
+                f"{tally.family}/{name}: refused, but not by name: {result['stderr'][-300:]}"
+            )
+        elif kind == "imported":
+            with h5py.File(path, "r") as f:
+                want = np.concatenate([f[f"data/{d}/obs/{key}"][()] for d in LENGTHS])
+            got = np.asarray(zarr.open_group(out, mode="r")[f"data/{key}"][...])
+            stored = np.float32 if want.dtype.kind == "f" else want.dtype
+            if got.dtype != stored or not np.array_equal(got, want.astype(stored)):
+                tally.not_exact(name, f"data/{key} is {got.dtype} {got.shape}, not the source's")
+    tally.record()
+    assert not tally.failures, "\n".join(tally.failures)
+    assert tally.counts["inputs tried"] >= 20 and tally.counts["clean refusals"] >= 20
+
+
+# ---------------------------------------------------------------------------------------------
+# Sources that are not regular files: opening a FIFO blocks, a device never ends
+
+DEVICES = ["/dev/zero", "/dev/null", "/dev/urandom", "/dev/full"]
+
+
+def special_files(root: Path, names: Sequence[str]) -> list[tuple[str, Path]]:
+    """A FIFO per name, a socket and the character devices, each also given through a
+    symbolic link and through a link to that link."""
+    root.mkdir(parents=True, exist_ok=True)
+    targets: list[tuple[str, Path]] = []
+    for name in names:
+        os.mkfifo(root / name)
+        targets.append((f"fifo {name}", root / name))
+    sock = root / f"sock{Path(names[0]).suffix}"
+    if len(str(sock)) < 100:  # the limit of a unix socket's path
+        with socket.socket(socket.AF_UNIX) as s:
+            s.bind(str(sock))
+        targets.append(("socket", sock))
+    targets += [(dev, Path(dev)) for dev in DEVICES if Path(dev).exists()]
+    out = []
+    for label, target in targets:
+        out.append((label, target))
+        link = root / f"link{len(out)}{Path(names[0]).suffix}"
+        link.symlink_to(target)
+        out.append((f"{label} via a link", link))
+        chain = root / f"chain{len(out)}{Path(names[0]).suffix}"
+        chain.symlink_to(link)
+        out.append((f"{label} via a link to a link", chain))
+    return out
+
+
+def test_special_files_as_hdf5_sources(tmp_path: Path, fuzz_pool: Pool) -> None:
+    variants = special_files(tmp_path / "in", ["pipe.hdf5", "pipe.h5", "pipe"])
+    outs = [tmp_path / "out" / str(i) / "o.zarr" for i in range(len(variants))]
+    for o in outs:
+        o.parent.mkdir(parents=True)
+    results = fuzz_pool.map(
+        [cli_job("import", "hdf5", p, o) for (_, p), o in zip(variants, outs, strict=True)],
+        timeout=20.0,
+    )
+    tally = Tally("hdf5 special")
+    for (name, _), out, result in zip(variants, outs, results, strict=True):
+        kind = verdict(result, out)
+        tally.add(name, kind, result)
+        if kind == "refused" and "not a regular file" not in result["stderr"]:
+            tally.failures.append(f"{tally.family}/{name}: refused, but: {result['stderr'][-300:]}")
+        elif kind == "refused" and result["seconds"] > 5:
+            tally.failures.append(f"{tally.family}/{name}: refused after {result['seconds']:.1f} s")
+        elif kind != "refused":
+            tally.failures.append(f"{tally.family}/{name}: {kind}, expected a refusal")
+    tally.record()
+    assert not tally.failures, "\n".join(tally.failures)
+    assert tally.counts["clean refusals"] >= 20

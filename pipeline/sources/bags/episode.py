@@ -130,11 +130,12 @@ class _Episode:
             if s.leaves is not None:
                 msg = msg if msg is not None else deserialize(self.reader, raw, conn, self.bag)
                 vector = self.shared.vectors[s.role]
-                value = vector.extract(msg, s.leaves[conn.msgtype])
+                where = f"{self.bag.path}: {s.topic}"
+                value = vector.extract(msg, s.leaves[conn.msgtype], where)
                 if value is None:
                     self.skipped[s.topic] += 1
                     continue
-                check_dim(vector, value, f"{self.bag.path}: {s.topic}")
+                check_dim(vector, value, where)
             k = self.aligner.k
             for g, values in self.aligner.push(s.role, t, now, value):
                 self.shared.sink.frame(g, values)

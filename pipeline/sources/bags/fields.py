@@ -5,7 +5,9 @@ of a Twist[Stamped], `wrench.force`, ...); without one, a type's documented defa
 numeric field in declaration order. Specs are checked against the types' definitions before
 any message is read. JointState fields are ordered by joint name (`joint_names`, or the first
 message's), so bags whose publishers list the joints differently give one layout; a message
-lacking a joint is skipped. Every vector of a topic must keep the first one's length.
+lacking a joint is skipped, and one whose names cannot order its values (none, an empty or a
+repeated name) is refused (`joint_names` names the joints of unnamed messages, in their
+order). Every vector of a topic must keep the first one's length.
 """
 
 from __future__ import annotations
@@ -56,6 +58,8 @@ class Vector:
         self.role = role
         self.spec = spec
         self.joints = list(joints) if joints else None
+        self.given = list(joints) if joints else None  # joint_names, as configured
+        self._checked: tuple[str, ...] | None = None  # the last joint names found usable
         self.dim: int | None = None
         self.labels: list[str] = []
         self._names: tuple[str, ...] | None = None
@@ -102,13 +106,13 @@ class Vector:
             return [Leaf(attrgetter(".".join(map(normalize_fieldname, path))), label)]
         return []  # text, lists of messages: no fixed numeric layout
 
-    def extract(self, msg: Any, leaves: list[Leaf]) -> np.ndarray | None:
+    def extract(self, msg: Any, leaves: list[Leaf], where: str) -> np.ndarray | None:
         """The vector of one message, or None for a JointState message lacking joints."""
         parts = []
         for leaf in leaves:
             value = np.asarray(leaf.get(msg), dtype=np.float64).ravel()
             if leaf.joint:
-                ordered = self._by_joint(msg.name, value)
+                ordered = self._by_joint(msg.name, value, where)
                 if ordered is None:
                     return None
                 value = ordered
@@ -119,8 +123,13 @@ class Vector:
             self.labels = self._labels(msg, leaves)
         return vec
 
-    def _by_joint(self, names: Sequence[str], values: np.ndarray) -> np.ndarray | None:
-        names = tuple(names) or tuple(f"joint{i}" for i in range(len(values)))  # unnamed
+    def _by_joint(self, names: Sequence[str], values: np.ndarray, where: str) -> np.ndarray | None:
+        names = tuple(names)
+        if not names and self.given:  # unnamed joints: named by joint_names, in their order
+            names = tuple(self.given)
+        elif names != self._checked:
+            _check_joint_names(names, where)
+            self._checked = names
         if len(values) != len(names):
             return None  # e.g. an empty velocity array
         if self.joints is None:
@@ -145,6 +154,28 @@ class Vector:
                 else [f"{leaf.label}[{i}]" for i in range(value.size)]
             )
         return out
+
+
+def _check_joint_names(names: tuple[str, ...], where: str) -> None:
+    """A JointState's values are ordered by joint name: names that cannot order them (none,
+    an empty one, one twice) are refused, not guessed at."""
+    if not names:
+        raise SourceError(
+            f"{where}: a JointState message lists no joint names, so its values cannot be "
+            "ordered by joint; name the joints in the order they are published with "
+            "--joint-names (joint_names)"
+        )
+    if any(not n.strip() for n in names):
+        raise SourceError(
+            f"{where}: a JointState message lists an empty joint name ({list(names)!r:.120}); "
+            "fix the publisher's joint names"
+        )
+    if len(set(names)) != len(names):
+        twice = next(n for n in names if names.count(n) > 1)
+        raise SourceError(
+            f"{where}: a JointState message names the joint {twice!r:.60} twice, so its values "
+            "cannot be ordered by joint; fix the publisher's joint names"
+        )
 
 
 def resolve(

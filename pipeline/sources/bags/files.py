@@ -21,6 +21,7 @@ import yaml
 from backports import zstd
 
 from pipeline.errors import SourceError
+from pipeline.sources.filetype import refuse_special, special_kind
 
 STORAGE_SUFFIXES = (".db3", ".mcap")
 
@@ -55,8 +56,19 @@ def _natural(name: str) -> list[Any]:
     return [int(p) if p.isdigit() else p.lower() for p in re.split(r"(\d+)", name)]
 
 
+BAG_EXPECTED = "a ROS 1 .bag file, a ROS 2 bag folder or a .db3 / .mcap file"
+
+
+def _named_as_bag(path: Path) -> bool:
+    return path.name.removesuffix(".zstd").endswith((".bag", *STORAGE_SUFFIXES))
+
+
 def _is_storage(path: Path) -> bool:
-    return path.is_file() and path.name.removesuffix(".zstd").endswith(STORAGE_SUFFIXES)
+    """A ROS 2 storage file; one that is a FIFO, socket or device is refused, not skipped."""
+    named = path.name.removesuffix(".zstd").endswith(STORAGE_SUFFIXES)
+    if named:
+        refuse_special(path, "a .db3 / .mcap storage file")
+    return named and path.is_file()
 
 
 def _stem(path: Path) -> str:
@@ -79,6 +91,9 @@ def find_bags(paths: Sequence[Path]) -> list[Bag]:
     for path in map(Path, paths):
         if not path.exists():
             raise SourceError(f"{path}: not found")
+        refuse_special(path, BAG_EXPECTED)
+        if path.is_dir():
+            refuse_special(path / "metadata.yaml", "a ROS 2 bag's metadata.yaml file")
         if path.is_dir() and not (path / "metadata.yaml").is_file():
             found = [b for child in sorted(path.iterdir()) if (b := _as_bag(child, nested=True))]
             if not found:
@@ -90,10 +105,7 @@ def find_bags(paths: Sequence[Path]) -> list[Bag]:
         elif bag := _as_bag(path, nested=False):
             bags.append(bag)
         else:
-            raise SourceError(
-                f"{path}: not a bag; expected a ROS 1 .bag file, a ROS 2 bag folder or a "
-                ".db3 / .mcap file"
-            )
+            raise SourceError(f"{path}: not a bag; expected {BAG_EXPECTED}")
     if len({b.path.resolve() for b in bags}) < len(bags):
         raise SourceError("the same bag is given twice; pass each bag or folder once")
     counts = Counter(b.name for b in bags)  # same names from two folders: add the folder
@@ -104,8 +116,17 @@ def find_bags(paths: Sequence[Path]) -> list[Bag]:
 
 
 def _as_bag(path: Path, *, nested: bool) -> Bag | None:
+    """`path` as a bag, or None if it is not one. Something that is named as a bag or is a
+    bag's metadata.yaml but is a FIFO, socket or device is refused: reading it would block or
+    never end, and skipping it would import fewer episodes than the folder holds."""
     if nested and path.name.startswith("."):
         return None
+    if special_kind(path) is not None:
+        if _named_as_bag(path):
+            refuse_special(path, BAG_EXPECTED)
+        return None
+    if path.is_dir():
+        refuse_special(path / "metadata.yaml", "a ROS 2 bag's metadata.yaml file")
     if path.is_file():
         if path.suffix == ".bag":
             return Bag(path, _stem(path), ros2=False, storage=(path,))
@@ -113,7 +134,7 @@ def _as_bag(path: Path, *, nested: bool) -> Bag | None:
     if (path / "metadata.yaml").is_file():
         storage, note = _listed_storage(path)
         return Bag(path, _stem(path), ros2=True, storage=storage, note=note)
-    if nested and (files := _storage_in(path)):
+    if nested and path.is_dir() and (files := _storage_in(path)):
         return Bag(path, _stem(path), True, files, "no metadata.yaml: read the storage files")
     return None
 
@@ -134,6 +155,8 @@ def _listed_storage(folder: Path) -> tuple[tuple[Path, ...], str | None]:
     else:
         why = "metadata.yaml lists no files"
     files = tuple(folder / n for n in names)
+    for p in files:
+        refuse_special(p, "a .db3 / .mcap storage file")
     if missing := [p.name for p in files if not p.is_file()]:
         raise SourceError(
             f"{folder}: metadata.yaml lists {', '.join(missing)}, which is missing; copy the "

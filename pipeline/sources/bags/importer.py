@@ -89,10 +89,6 @@ def check_config(cfg: BagSourceConfig) -> None:
         spec = getattr(cfg, name)
         if spec is not None and not all(t.strip() for t in spec.split("+")):
             raise ConfigError(f"bags: {name} {spec!r}: empty field in the '+'-joined list")
-    if cfg.joint_names is not None and (
-        not cfg.joint_names or len(set(cfg.joint_names)) != len(cfg.joint_names)
-    ):
-        raise ConfigError("bags: joint_names must be a non-empty list of distinct names")
 
 
 def import_bags(

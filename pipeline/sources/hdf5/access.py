@@ -20,6 +20,7 @@ import h5py
 import numpy as np
 
 from pipeline.errors import SourceError, os_error_message
+from pipeline.sources.filetype import refuse_special
 
 # What the HDF5 library raises for damaged or truncated bytes (h5py maps its errors on these).
 H5_ERRORS = (OSError, KeyError, RuntimeError, ValueError, UnicodeError)
@@ -50,6 +51,7 @@ def open_file(src: Path) -> h5py.File:
         raise SourceError(f"{src}: is a folder; expected a robomimic .hdf5 file")
     if not src.exists():
         raise SourceError(f"{src}: no such file")
+    refuse_special(src, "a robomimic .hdf5 file")  # a FIFO would block the open below
     try:
         with src.open("rb") as f:
             f.read(8)
@@ -109,6 +111,18 @@ def dataset(src: Path, parent: h5py.Group, name: str, what: str) -> h5py.Dataset
     if found is not None and not isinstance(found, h5py.Dataset):
         raise SourceError(f"{src}: {_path(parent, name)} is a group; expected the {what} dataset")
     return found
+
+
+def dataset_at(src: Path, parent: h5py.Group, path: str, what: str) -> h5py.Dataset | None:
+    """The dataset at `path` below `parent` (`a/b/c`: through groups `a` and `b`), each link
+    checked as `node` checks it; None if a part of the path is not there."""
+    *groups, last = path.split("/")
+    for name in groups:
+        found = group(src, parent, name, "enclosing")
+        if found is None:
+            return None
+        parent = found
+    return dataset(src, parent, last, what)
 
 
 def keys(src: Path, g: h5py.Group) -> list[str]:

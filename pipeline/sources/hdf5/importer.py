@@ -29,6 +29,8 @@ from pipeline.sources.nonfinite import NonFinite
 from pipeline.store import StoreWriter
 from pipeline.store.outputs import check_output
 
+REPORTED = ("nonfinite", "filters", "warnings")  # the report's fields kept in import_report
+
 
 @dataclass
 class Hdf5ImportReport:
@@ -78,11 +80,7 @@ def import_hdf5(
         with StoreWriter(out, "imported", force=force, inputs=[src], storage=cfg.storage) as writer:
             _write_demos(src, f, plan, writer, finite, progress)
             report.nonfinite = finite.report()
-            report.warnings = [
-                f"mask/{k}: {len(v['unknown'])} names not in data"
-                for k, v in plan.filter_report.items()
-                if v["unknown"]
-            ]
+            report.warnings = plan.notes
             sha256 = digest.digests()[src.resolve()]
             writer.commit(_provenance(cfg, src, sha256, synthetic(src, f), plan, report))
     report.episodes, report.frames = len(plan.demos), sum(plan.lengths)
@@ -111,7 +109,8 @@ def _provenance(
         lowdim=plan.lowdim,
         maps=plan.maps,
         import_report={
-            k: v for k, v in asdict(report).items() if k in ("nonfinite", "filters", "warnings")
+            **{k: v for k, v in asdict(report).items() if k in REPORTED},
+            "obs_paths": plan.paths,  # array -> obs path, where they differ (obs groups)
         },
     )
 
@@ -167,13 +166,14 @@ def _write_demo(
     with h5.reading(src, name):
         obs = demo["obs"]
         for key in plan.cameras:
-            _copy(writer, key, obs[key], n, np.dtype(np.uint8), reads[key], _no_check)
+            ds = obs[plan.path(key)]
+            _copy(writer, key, ds, n, np.dtype(np.uint8), reads[key], _no_check)
         for key in plan.lowdim + plan.maps:
-            dtype = plan.shapes[key][1]
-            _copy(writer, key, obs[key], n, dtype, reads[key], check(f"obs/{key}"))
+            dtype, path = plan.shapes[key][1], plan.path(key)
+            _copy(writer, key, obs[path], n, dtype, reads[key], check(f"obs/{path}"))
         actions = demo["actions"]
         f32 = np.dtype(np.float32)
-        _copy(writer, "action", actions, n, f32, reads["actions"], check("actions"))
+        _copy(writer, "action", actions, n, f32, reads["action"], check("actions"))
 
 
 def _copy(

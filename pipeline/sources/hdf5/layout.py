@@ -22,10 +22,14 @@ from typing import Any
 import h5py
 import numpy as np
 
+from pipeline import schema
 from pipeline.errors import SourceError
 from pipeline.sources.hdf5 import access as h5
 
 DEMO_RE = re.compile(r"demo_(\d+)")
+NESTED_LISTED = 50  # datasets inside obs/ groups named in a message, at most
+NESTED_DEPTH = 8  # groups deep
+NESTED_VISITS = 2000  # groups and datasets looked at
 STATES_TO_OBS = (
     "observations must be extracted first, e.g. with robomimic's "
     "scripts/dataset_states_to_obs.py or RoboCasa's scripts/dataset_states_to_obs.py"
@@ -65,18 +69,64 @@ def demo_groups(src: Path, data: h5py.Group, demos: list[str]) -> list[h5py.Grou
     return groups
 
 
-def observations(src: Path, name: str, demo: h5py.Group) -> dict[str, h5py.Dataset]:
-    """The first demo's obs datasets by key, in key order; a demo without obs is refused."""
+def observations(
+    src: Path, name: str, demo: h5py.Group
+) -> tuple[h5py.Group, dict[str, h5py.Dataset], list[str]]:
+    """The first demo's obs group, its datasets by key and the names of the groups beside
+    them (Isaac Lab Mimic's `datagen_info`), in key order; a demo without obs is refused."""
     obs = h5.group(src, demo, "obs", "obs")
     if obs is None:
         kind = "raw robosuite demo file" if "states" in demo else "file without observations"
         raise SourceError(f"{src}: {name} has no obs group: this is a {kind}; {STATES_TO_OBS}")
-    found = {}
+    found, groups = {}, []
     for key in sorted(h5.keys(src, obs)):
-        ds = h5.dataset(src, obs, key, "observation")
-        assert ds is not None
-        found[key] = ds
-    return found
+        node = h5.node(src, obs, key)
+        if isinstance(node, h5py.Group):
+            groups.append(key)
+        elif node is not None:
+            found[key] = node
+    return obs, found, groups
+
+
+def nested_datasets(src: Path, obs: h5py.Group, groups: list[str]) -> tuple[list[str], bool]:
+    """Paths below obs/ of the datasets inside `groups` (`datagen_info/eef_pose/tcp`), to name
+    in messages: at most NESTED_LISTED of them and NESTED_DEPTH groups deep, and whether more
+    were left out. Never an error: what cannot be read inside a group is left out, so that
+    nested groups never stand in the way of the keys an import takes."""
+    paths: list[str] = []
+    more = False
+    todo = [(g, 1) for g in reversed(groups)]
+    for _ in range(NESTED_VISITS):  # hard links can make cycles: the walk is bounded
+        if not todo:
+            return paths, more
+        path, depth = todo.pop()
+        try:
+            with h5.reading(src, path):
+                node = obs[path]
+                if isinstance(node, h5py.Dataset):
+                    if len(paths) == NESTED_LISTED:
+                        return paths, True
+                    paths.append(path)
+                elif isinstance(node, h5py.Group):
+                    if depth > NESTED_DEPTH:
+                        more = True
+                        continue
+                    todo += [(f"{path}/{k}", depth + 1) for k in sorted(node.keys(), reverse=True)]
+        except SourceError:
+            more = True
+    return paths, True
+
+
+def stored_name(path: str) -> str:
+    """The store's array name for an obs key: the path of a dataset inside obs groups,
+    `datagen_info/eef_pose/tcp`, becomes `datagen_info.eef_pose.tcp` (zarr would read each
+    '/' as a group); a key directly under obs/ keeps its name."""
+    return path.replace("/", ".")
+
+
+def named_as_camera(key: str) -> bool:
+    """`agentview_image`, LIBERO's `eye_in_hand_rgb`: a key that names a camera's frames."""
+    return key.endswith(schema.CAMERA_SUFFIXES)
 
 
 def actions(src: Path, demo: h5py.Group) -> h5py.Dataset:
