@@ -105,8 +105,11 @@ def plan_import(src: Path, f: h5py.File, cfg: Hdf5SourceConfig) -> Plan:
 def _total_note(src: Path, data: h5py.Group, steps: int) -> list[str]:
     """robomimic's (and Isaac Lab's) `total` attribute is the number of steps, but writers
     that add or drop demos leave it stale; the demos' own lengths are what is imported."""
-    with h5.reading(src, "data.attrs['total']"):
-        total = data.attrs.get("total")
+    try:  # not used: unreadable, it is no reason to refuse the file
+        with h5.reading(src, "data.attrs['total']"):
+            total = data.attrs.get("total")
+    except SourceError:
+        return []
     if isinstance(total, np.ndarray) and total.size == 1:
         total = total.reshape(()).item()
     if isinstance(total, bool | np.bool_) or not isinstance(total, int | np.integer):
