@@ -112,15 +112,26 @@ class JpegXL(_FrameCodec):
         import imagecodecs
 
         image = frames[0] if frames.shape[0] == 1 else frames  # several frames: multi-frame
-        return bytes(
-            imagecodecs.jpegxl_encode(
-                image,
-                lossless=self.lossless,
-                effort=self.effort,
-                distance=self.distance,
-                numthreads=1,
+        effort = self.effort
+        while True:
+            data = bytes(
+                imagecodecs.jpegxl_encode(
+                    image,
+                    lossless=self.lossless,
+                    effort=effort,
+                    distance=self.distance,
+                    numthreads=1,
+                )
             )
-        )
+            # libjxl's lossless fast path (effort 1) changes a pixel of some frames (seen on
+            # small noisy ones: 3 of 600 random 1-40 px frames, none of 2,768 real 84 px ones),
+            # so a lossless chunk is decoded and compared; a mismatch is encoded again with
+            # more effort (2 had no mismatch in 2,000), never stored as it is.
+            if not self.lossless or np.array_equal(self.decode_frames(data, frames.shape), frames):
+                return data
+            if effort is not None and effort >= 9:
+                raise ValueError("JPEG-XL: a lossless encoding did not decode to the frames")
+            effort = 2 if effort is None else effort + 1
 
     def decode_frames(self, data: bytes, shape: tuple[int, ...]) -> np.ndarray:
         import imagecodecs

@@ -240,3 +240,25 @@ def test_write_parts_many_buffers(tmp_path: Path) -> None:
     parts = [rng.bytes(int(n)) for n in rng.integers(0, 50, 3000)]
     write_parts(tmp_path / "f", parts)
     assert (tmp_path / "f").read_bytes() == b"".join(parts)
+
+
+def test_lossless_jpegxl_is_lossless_where_libjxls_fast_path_is_not() -> None:
+    """libjxl's lossless effort 1 changes a pixel of some frames (found with imagecodecs
+    2026.3.6 on small noisy frames): the codec checks and encodes those again."""
+    import imagecodecs
+    from s2_zarr_codecs import JpegXL
+
+    rng = np.random.default_rng(6)
+    frames = [
+        rng.integers(0, 256, (*rng.integers(1, 41, 2), 3), dtype=np.uint8) for _ in range(800)
+    ]
+    fast = [
+        np.asarray(imagecodecs.jpegxl_decode(imagecodecs.jpegxl_encode(f, lossless=True, effort=1)))
+        for f in frames
+    ]
+    assert any(not np.array_equal(d.reshape(f.shape), f) for d, f in zip(fast, frames, strict=True))
+    codec = JpegXL()
+    for f in frames:
+        assert np.array_equal(
+            codec.decode_frames(codec.encode_frames(f[None]), (1, *f.shape)), f[None]
+        )
