@@ -4,11 +4,36 @@
 # (where the models run, not what they compute) nothing. Model folders (`models.dir`) are deps,
 # so replacing the weights re-runs the stages that use them.
 stages:
+  # params.yaml checked as a whole before any other stage (stages/check.py): its dep is the
+  # whole file, so any edit runs it and a misspelt section or key stops `dvc repro` with one
+  # line; its output (committed, never changing while the params are valid) is every other
+  # stage's first dep, so a valid edit re-runs only this and the stages that read the keys.
+  check:
+    cmd: python stages/check.py --out params.checked
+    deps:
+      - params.yaml
+      - pipeline/__init__.py
+      - pipeline/config/__init__.py
+      - pipeline/config/experiments.py
+      - pipeline/config/parse.py
+      - pipeline/config/sections.py
+      - pipeline/config/stages.py
+      - pipeline/config/yaml_file.py
+      - pipeline/errors.py
+      - pipeline/interrupts.py
+      - pipeline/prompt.py
+      - stages/check.py
+    outs:
+      - params.checked:
+          cache: false
+          persist: true
+
   import:
     foreach: ${sources}
     do:
       cmd: python stages/import_source.py ${key} --out data/imported/${key}.zarr
       deps:
+        - params.checked
         - ${item.path}
         - pipeline/__init__.py
         - pipeline/config/__init__.py
@@ -66,6 +91,7 @@ stages:
         python stages/depth.py ${key} --imported data/imported/${key}.zarr
         --out data/features/${key}/depth.zarr
       deps:
+        - params.checked
         - data/imported/${key}.zarr
         - ${models.dir}/depth
         - pipeline/__init__.py
@@ -122,6 +148,7 @@ stages:
         python stages/segment.py ${key} --imported data/imported/${item.source}.zarr
         --out data/features/${key}/mask.zarr
       deps:
+        - params.checked
         - data/imported/${item.source}.zarr
         - ${models.dir}/detector
         - ${models.dir}/segmenter
@@ -182,6 +209,7 @@ stages:
         --depth data/features/${item.source}/depth.zarr --mask data/features/${key}/mask.zarr
         --out data/datasets/${key}.zarr
       deps:
+        - params.checked
         - data/imported/${item.source}.zarr
         - data/features/${item.source}/depth.zarr
         - data/features/${key}/mask.zarr
@@ -229,6 +257,7 @@ stages:
         --metrics metrics/${key}/train.json --plot metrics/${key}/train_loss.csv
         --out models/${key}
       deps:
+        - params.checked
         - data/datasets/${item.variant}.zarr
         - pipeline/__init__.py
         - pipeline/config/__init__.py
@@ -292,6 +321,7 @@ stages:
         python stages/evaluate.py ${key} --model models/${key} --datasets data/datasets
         --plots metrics/${key}/eval_by_step --out metrics/${key}/eval.json
       deps:
+        - params.checked
         - models/${key}
         - data/datasets
         - pipeline/__init__.py

@@ -13,10 +13,10 @@ import logging
 from collections.abc import Sequence
 
 from pipeline import __version__, interrupts
-from pipeline.cli import bags, core, models, stages
+from pipeline.cli import bags, check, core, models, stages
 from pipeline.cli.options import Groups
 
-GROUPS = (core, bags, models, stages)
+GROUPS = (core, bags, models, stages, check)
 
 
 def build_parser() -> argparse.ArgumentParser:

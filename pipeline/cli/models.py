@@ -22,7 +22,7 @@ from pipeline.config import (
     Params,
     SegmentConfig,
     flag,
-    load_params,
+    params_or_defaults,
     parse_section,
     to_dict,
 )
@@ -117,11 +117,8 @@ def _params_arg(p: argparse.ArgumentParser) -> None:
 
 
 def _params(path: Path | None) -> Params:
-    """The given params file (which must exist), else ./params.yaml if there is one."""
-    if path is None:
-        default = Path("params.yaml")
-        return load_params(default) if default.is_file() else Params()
-    return load_params(path)
+    """The given params file (which must be one), else ./params.yaml if there is one."""
+    return params_or_defaults(path)
 
 
 def _models(args: argparse.Namespace, params: Params) -> ModelsConfig:

@@ -22,8 +22,8 @@ def _common(p: argparse.ArgumentParser, *, models: bool = True) -> None:
     p.add_argument(
         "--params",
         type=Path,
-        default=Path("params.yaml"),
-        help="params file whose sections to use, if it exists (default params.yaml)",
+        help="params file whose sections to use (default: params.yaml if there is one, else "
+        "the defaults)",
     )
     if models:
         p.add_argument(
@@ -175,7 +175,7 @@ def _add_preview(groups: Groups) -> None:
 
 
 def _params(args: argparse.Namespace) -> Params:
-    params = config.load_params(args.params) if args.params.is_file() else Params()
+    params = config.params_or_defaults(args.params)
     if getattr(args, "models_dir", None) is not None:
         models = dataclasses.replace(params.models, dir=str(args.models_dir))
         params = dataclasses.replace(params, models=models)
@@ -229,6 +229,7 @@ def _cmd_assemble(args: argparse.Namespace) -> int:
     from pipeline.stages.assemble import build_dataset
     from pipeline.store import Store
 
+    _params(args)  # no section is read, but a --params that is no params file is refused
     mask = Store(args.mask, "mask")
     cfg = config.AssembleStage(
         str(mask.attrs.get("variant") or "adhoc"),
@@ -245,6 +246,17 @@ def _cmd_assemble(args: argparse.Namespace) -> int:
 def _cmd_variant_add(args: argparse.Namespace) -> int:
     from pipeline.config.edit import add_variant
 
+    def imported_cameras(source: str) -> list[str] | None:
+        """The cameras of the source's import (dvc.yaml's import@ output), when it is built."""
+        from pipeline.errors import S2Error
+        from pipeline.store import Store
+
+        store = args.params.parent / "data" / "imported" / f"{source}.zarr"
+        try:
+            return Store(store, "imported").cameras() if store.is_dir() else None
+        except S2Error:  # damaged or not an import: segment@ will say so; not checked here
+            return None
+
     entry = add_variant(
         args.params,
         args.name,
@@ -253,6 +265,7 @@ def _cmd_variant_add(args: argparse.Namespace) -> int:
         source=args.source,
         cameras=args.camera,
         force=args.force,
+        source_cameras=imported_cameras,
     )
     print(f"added variants.{args.name} to {args.params}: {json.dumps(entry)}")
     print(f"`dvc repro` now builds segment@{args.name} and assemble@{args.name}")

@@ -5,7 +5,8 @@
 - `parse`: the checks (types, ranges, dotted-key errors) and `load_params`;
 - `stages`: what each DVC stage reads of the validated `Params`;
 - `yaml_file`: the file's bytes into plain data, safely (duplicate keys, alias bombs...);
-- `edit`: `s2 variant add/list`, editing params.yaml in place (import it from there).
+- `edit`: `s2 variant add/list`, editing params.yaml in place (import it from there);
+- `splice`: an entry set as a text edit, every other byte of the file kept (used by `edit`).
 
 Every name a caller needs is re-exported here, so `from pipeline.config import X` is the one
 spelling outside this package. DVC tracks the same keys granularly (see dvc.yaml), so a stage
@@ -28,10 +29,13 @@ from pipeline.config.experiments import (
 from pipeline.config.parse import (
     NAME_RE,
     Label,
+    check_cameras,
     check_name,
     check_prompt,
+    declared_cameras,
     flag,
     load_params,
+    params_or_defaults,
     parse_params,
     parse_section,
     to_dict,
@@ -91,9 +95,11 @@ __all__ = [
     "StorageConfig",
     "VariantConfig",
     "assemble_stage",
+    "check_cameras",
     "check_experiment",
     "check_name",
     "check_prompt",
+    "declared_cameras",
     "depth_stage",
     "experiment",
     "experiment_key",
@@ -102,6 +108,7 @@ __all__ = [
     "load_params",
     "load_yaml",
     "nest_experiment",
+    "params_or_defaults",
     "parse_params",
     "parse_section",
     "section_keys",

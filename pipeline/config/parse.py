@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import re
+import stat
 import types
 import typing
 from collections.abc import Callable
@@ -27,7 +29,7 @@ from pipeline.config.experiments import (
     experiment_key,
     section_keys,
 )
-from pipeline.config.sections import Params
+from pipeline.config.sections import BagSourceConfig, Params, SourceConfig
 from pipeline.config.yaml_file import load_yaml
 from pipeline.errors import ConfigError, os_error_message
 from pipeline.prompt import Prompt
@@ -61,6 +63,24 @@ def check_prompt(prompt: Any, where: str) -> str:
         raise ConfigError(f"{where} is {short(prompt)}; it must name a class, e.g. 'rice. bowl.'")
     Prompt.parse(prompt, where)
     return prompt
+
+
+def declared_cameras(source: SourceConfig) -> list[str] | None:
+    """The cameras a source's import holds as its section says: a bag folder's `image_key`, an
+    HDF5 file's `cameras`; None when the section leaves them to the file (every camera)."""
+    if isinstance(source, BagSourceConfig):
+        return [source.image_key]
+    return source.cameras
+
+
+def check_cameras(cameras: list[str], have: list[str], where: str, source: str) -> None:
+    """Cameras a variant asks for must be cameras of its source."""
+    for cam in cameras:
+        if cam not in have:
+            raise ConfigError(
+                f"{where} names {short(cam)}, which is not a camera of source {source} "
+                f"(its cameras: {', '.join(have) or 'none'})"
+            )
 
 
 _SINGULAR = {"sources": "source", "variants": "variant", "experiments": "experiment"}
@@ -255,6 +275,10 @@ def parse_params(data: Any, origin: str = "params.yaml") -> Params:
                 f"sources ({', '.join(params.sources) or 'none defined'})"
             )
         check_prompt(variant.prompt, f"{origin}: variants.{name}.prompt")
+        have = declared_cameras(params.sources[variant.source])
+        if variant.cameras is not None and have is not None:
+            where = f"{origin}: variants.{name}.cameras"
+            check_cameras(variant.cameras, have, where, variant.source)
     for name, exp in params.experiments.items():
         check_experiment(exp, f"{origin}: experiments.{name}")
         refs = [(exp.variant, "variant"), *((v, experiment_key("eval_on")) for v in exp.eval_on)]
@@ -267,18 +291,48 @@ def parse_params(data: Any, origin: str = "params.yaml") -> Params:
     return params
 
 
+MAX_BYTES = 8 * 2**20  # params.yaml is a few KB; a file this big is not one, and parsing is slow
+
+
 def load_params(path: str | Path = "params.yaml") -> Params:
-    """Read and validate params.yaml."""
+    """Read and validate params.yaml: a regular file (a FIFO or a device would block or never
+    end), of a sane size, through a symbolic link if it is one."""
     path = Path(path)
-    if path.is_dir():
+    try:
+        info = path.stat()
+    except FileNotFoundError:
+        raise ConfigError(
+            f"{path}: not found; give an existing params file (./params.yaml: run from the "
+            "repository root)"
+        ) from None
+    except OSError as exc:
+        raise ConfigError(f"cannot read the params file: {os_error_message(exc, path)}") from None
+    if stat.S_ISDIR(info.st_mode):
         raise ConfigError(f"{path}: is a folder; give the params file, e.g. {path / 'params.yaml'}")
+    if not stat.S_ISREG(info.st_mode):
+        raise ConfigError(
+            f"{path}: is not a regular file (a pipe or a device); give the params file"
+        )
+    if info.st_size > MAX_BYTES:
+        raise ConfigError(
+            f"{path}: is {info.st_size / 2**20:.0f} MiB; a params file is a few KB (at most "
+            f"{MAX_BYTES // 2**20} MiB): is it the right file?"
+        )
     try:
         data = path.read_bytes()
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: not found; run from the repository root") from None
     except OSError as exc:
         raise ConfigError(f"cannot read the params file: {os_error_message(exc, path)}") from None
     return parse_params(load_yaml(path, data), str(path))
+
+
+def params_or_defaults(path: Path | None) -> Params:
+    """What a command with `--params` reads: the file given (which must be a params file: a
+    folder or a missing file is refused, never read as the defaults), else ./params.yaml when
+    there is one (anything there, a folder or a broken link included), else the defaults."""
+    if path is None:
+        default = Path("params.yaml")
+        return load_params(default) if os.path.lexists(default) else Params()
+    return load_params(path)
 
 
 def to_dict(obj: Any) -> Any:

@@ -217,12 +217,13 @@ def test_an_experiment_differing_in_one_key_is_four_lines(tmp_path: Path) -> Non
 
 
 def test_variant_add_keeps_the_repository_params_but_its_line(tmp_path: Path) -> None:
-    """ruamel's round trip keeps the experiments' anchor, merge keys and comments."""
+    """The experiments' anchor, merge keys and comments stay (tests/config/test_edit.py: the
+    same byte for byte)."""
     file = tmp_path / "params.yaml"
     file.write_text((REPO / "params.yaml").read_text())
     add_variant(file, "wheat", prompt="wheat. bowl.", from_variant="rice")
     old, new = (REPO / "params.yaml").read_text().splitlines(), file.read_text().splitlines()
     added = [line for line in new if line not in old]
-    assert added == ["  wheat: {source: scoop_rice, prompt: wheat. bowl.}"]
+    assert added == ['  wheat: {source: scoop_rice, prompt: "wheat. bowl."}']  # as its neighbours
     assert [line for line in new if line not in added] == old
     assert load_params(file).experiments == load_params(REPO / "params.yaml").experiments

@@ -50,6 +50,8 @@ def test_every_dvc_stage_script_runs_its_groups_spec() -> None:
     module's), and the spec's group is the dvc.yaml group whose cmd runs the script."""
     groups = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]
     for group, body in groups.items():
+        if group == "check":  # no NAME, no section: test_check_stage_comes_before_every_stage
+            continue
         cmd = body["do"]["cmd"]
         script = REPO / cmd.split()[1]
         tree = ast.parse(script.read_text())
@@ -66,3 +68,20 @@ def test_every_dvc_stage_script_runs_its_groups_spec() -> None:
         assert spec is SPECS[group], (group, script)
         assert Path(cmd.split()[1]).stem == (spec.script or spec.group)
         assert body["do"].get("params"), group  # every stage names the params it reads
+
+
+def test_check_stage_comes_before_every_stage() -> None:
+    """The check stage depends on the whole params.yaml file (not keys of it), writes an
+    uncached file that survives a failed check (persist), and every other stage's first dep
+    is that file: DVC runs the check first whenever params.yaml changes, whatever the target."""
+    groups = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]
+    check = groups["check"]
+    assert check["cmd"] == "python stages/check.py --out params.checked"
+    assert check["deps"][0] == "params.yaml" and "params" not in check
+    assert check["outs"] == [{"params.checked": {"cache": False, "persist": True}}]
+    for group, body in groups.items():
+        if group != "check":
+            assert body["do"]["deps"][0] == "params.checked", group
+    from stages.check import CHECKED
+
+    assert (REPO / "params.checked").read_text() == CHECKED  # committed, as the stage writes it

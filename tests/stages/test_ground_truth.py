@@ -277,6 +277,7 @@ def test_stage_scripts_take_the_method_from_params(imported: Path, tmp_path: Pat
 
 
 def test_cli_method_option(imported: Path, tmp_path: Path, run_cli: Any) -> None:
+    (tmp_path / "defaults.yaml").write_text("{}\n")  # every section's defaults
     rc, out, _ = run_cli(
         "segment",
         imported,
@@ -286,7 +287,7 @@ def test_cli_method_option(imported: Path, tmp_path: Path, run_cli: Any) -> None
         "--method",
         "ground_truth",
         "--params",
-        tmp_path / "none.yaml",
+        tmp_path / "defaults.yaml",
     )
     assert rc == 0 and "0 robot0_agentview_left_image frames without detection" in out
     rc, _, _ = run_cli("depth", imported, tmp_path / "d.zarr", "--method", "ground_truth")

@@ -72,7 +72,7 @@ def repo(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_full_repro_then_nothing(repo: Path, ray_env: dict[str, str]) -> None:
     res = dvc(repo, "repro", env=ray_env)
-    assert ran(res) == ALL
+    assert ran(res) == {"check", *ALL}  # params.yaml checked first (test_check_stage.py)
     imported = Store(repo / "data/imported/rice.zarr", "imported")
     depth = Store(repo / "data/features/rice/depth.zarr", "depth")
     mask = Store(repo / "data/features/rice/mask.zarr", "mask")
@@ -107,7 +107,7 @@ def test_in_process_stages_give_the_same_bytes(repo: Path) -> None:
     invalidation tests below use it; forced re-runs must match the Ray-built stores exactly."""
     before = lock_md5(repo)
     edit_params(repo, {"ray.enabled": False})
-    assert ran(dvc(repo, "repro")) == set()
+    assert ran(dvc(repo, "repro")) == {"check"}  # every edit of params.yaml is checked
     res = dvc(repo, "repro", "-f", "--single-item", "depth@rice", "segment@cereal")
     assert ran(res) == {"depth@rice", "segment@cereal"}
     assert lock_md5(repo) == before
@@ -119,7 +119,7 @@ def test_reprompt_reruns_its_variant_only(repo: Path, ray_env: dict[str, str]) -
     stamp = depth_json.stat().st_mtime_ns
     edit_params(repo, {"variants.cereal.prompt": "cereal. spoon."})
     res = dvc(repo, "repro", env=ray_env)
-    assert ran(res) == {"segment@cereal", "assemble@cereal"}
+    assert ran(res) == {"check", "segment@cereal", "assemble@cereal"}
     after = lock_md5(repo)
     assert after["data/features/cereal/mask.zarr"] != before["data/features/cereal/mask.zarr"]
     assert {
@@ -130,7 +130,7 @@ def test_reprompt_reruns_its_variant_only(repo: Path, ray_env: dict[str, str]) -
     # Back to the earlier prompt: DVC's run-cache restores both outputs without a model run.
     edit_params(repo, {"variants.cereal.prompt": "cereal. bowl."})
     back = dvc(repo, "repro", env=ray_env)
-    assert ran(back) == set()
+    assert ran(back) == {"check"}
     assert "Stage 'segment@cereal' is cached - skipping run" in back.stdout
     assert lock_md5(repo) == before
 
@@ -139,6 +139,7 @@ def test_depth_settings_rerun_depth_and_assemble(repo: Path, ray_env: dict[str, 
     edit_params(repo, {"depth.low": 0.1})
     res = dvc(repo, "repro", env=ray_env)
     assert ran(res) == {
+        "check",
         "depth@rice",
         "depth@cereal",
         "assemble@rice",
@@ -149,7 +150,10 @@ def test_depth_settings_rerun_depth_and_assemble(repo: Path, ray_env: dict[str, 
 def test_segment_settings_rerun_segment_and_assemble(repo: Path, ray_env: dict[str, str]):
     edit_params(repo, {"segment.max_detections": 4})
     res = dvc(repo, "repro", env=ray_env)
-    assert ran(res) == {f"{s}@{v}" for s in ("segment", "assemble") for v in ("rice", "cereal")}
+    assert ran(res) == {
+        "check",
+        *(f"{s}@{v}" for s in ("segment", "assemble") for v in ("rice", "cereal")),
+    }
     mask = Store(repo / "data/features/rice/mask.zarr")
     assert mask.array(schema.detection_keys("robot0_eye_in_hand_image")["boxes"]).shape[1] == 4
 
@@ -166,14 +170,15 @@ def test_variant_add_runs_only_its_stages(repo: Path, ray_env: dict[str, str]) -
     assert "variants.bowl" in res.stdout
     text = (repo / "params.yaml").read_text()
     assert "# a variant = a source seen through a prompt" in text  # comments survive
-    assert "bowl: {source: rice, prompt: bowl.}" in text  # in the style of its neighbours
+    # In the style of its neighbours (edit_params, ruamel's round trip, dropped their quotes).
+    assert "  bowl: {source: rice, prompt: bowl.}\n" in text
     listed = subprocess.run(
         [str(s2), "variant", "list"], cwd=repo, capture_output=True, text=True, check=True
     ).stdout
     assert re.search(r"bowl\s+rice\s+'bowl.'\s+\[changed: segment@bowl", listed)
     assert re.search(r"rice\s+rice\s+'rice. bowl.'\s+\[up to date\]", listed)
     out = dvc(repo, "repro", env=ray_env)
-    assert ran(out) == {"segment@bowl", "assemble@bowl"}
+    assert ran(out) == {"check", "segment@bowl", "assemble@bowl"}
 
 
 def test_model_folders_are_dependencies(repo: Path, tmp_path: Path) -> None:
@@ -220,7 +225,7 @@ def test_new_source_runs_import_and_depth(repo: Path, ray_env: dict[str, str]) -
         },
     )
     res = dvc(repo, "repro", env=ray_env)
-    assert ran(res) == {"import@bags", "depth@bags"}
+    assert ran(res) == {"check", "import@bags", "depth@bags"}
     depth = Store(repo / "data/features/bags/depth.zarr", "depth")
     assert depth.array("robot0_eye_in_hand_depth").shape[0] == depth.n_frames > 0
 
@@ -276,7 +281,7 @@ def test_two_node_cluster_gives_the_same_stores(repo: Path) -> None:
         # One actor per node. torch's results depend on its thread count in the last bits, so
         # keep the 2 threads of the run before; ray.* re-runs nothing by itself.
         edit_params(repo, {"ray.actors": 2, "ray.threads_per_actor": 2})
-        assert ran(dvc(repo, "repro", env={"RAY_ADDRESS": cluster.address})) == set()
+        assert ran(dvc(repo, "repro", env={"RAY_ADDRESS": cluster.address})) == {"check"}
         res = dvc(
             repo,
             "repro",

@@ -221,6 +221,7 @@ def test_assemble_refuses_stores_of_another_recording(
 def test_a_prompt_that_finds_nothing_gives_zero_masks_and_a_count(
     imported: Path, tiny: Path, tmp_path: Path, run_cli
 ) -> None:
+    (tmp_path / "defaults.yaml").write_text("{}\n")  # every section's defaults
     rc, out, err = run_cli(
         "segment",
         imported,
@@ -233,7 +234,7 @@ def test_a_prompt_that_finds_nothing_gives_zero_masks_and_a_count(
         "--box-threshold",
         "1.0",
         "--params",
-        tmp_path / "none.yaml",
+        tmp_path / "defaults.yaml",
     )
     assert rc == 0, err
     assert "14 robot0_eye_in_hand_image frames without detection" in out
@@ -349,7 +350,8 @@ def test_preview_png_and_mp4(built: dict[str, Path], tmp_path: Path, run_cli) ->
 def test_build_commands_match_the_library(
     imported: Path, built: dict[str, Path], tiny: Path, tmp_path: Path, run_cli
 ) -> None:
-    none = tmp_path / "none.yaml"
+    none = tmp_path / "defaults.yaml"
+    none.write_text("{}\n")  # every section's defaults (a missing --params file is refused)
     rc, out, err = run_cli(
         "depth", imported, tmp_path / "d.zarr", "--local", "--models-dir", tiny, "--params", none
     )

@@ -63,6 +63,7 @@ def repo(tmp_path_factory: pytest.TempPathFactory, trainer_stores: Stores) -> Pa
     shutil.copytree(stores.root / "weights", repo / "weights")
     exps = load_params(repo / "params.yaml").experiments
     assert exps["rgb_rice"].steps == 3 and exps["rgb_rice"].obs == ["rgb"]  # merged
+    dvc(repo, "repro", "check")  # params.checked, which every stage depends on
     dvc(repo, "commit", "-f", *UPSTREAM)  # the stores as those stages would have built them
     return repo
 
@@ -97,7 +98,8 @@ def test_repro_trains_and_evaluates_then_exp_run_reruns_only_its_stages(repo: Pa
         "experiments.s2_rice.eval.eval_windows=4",
     )
     ran = {line.split("'")[1] for line in out.splitlines() if line.startswith("Running stage")}
-    assert ran == {"train@rgb_rice", "evaluate@rgb_rice", "evaluate@s2_rice"}  # s2 not retrained
+    # The edited params.yaml is checked first; s2_rice is not retrained.
+    assert ran == {"check", "train@rgb_rice", "evaluate@rgb_rice", "evaluate@s2_rice"}
     assert json.loads((repo / "metrics/rgb_rice/train.json").read_text())["steps"] == 5
     assert json.loads((repo / "metrics/s2_rice/train.json").read_text())["steps"] == 3
     assert json.loads((repo / "metrics/s2_rice/eval.json").read_text())["cereal"]["windows"] == 4
@@ -119,7 +121,7 @@ def test_an_experiment_in_four_lines_runs_its_own_two_stages(repo: Path) -> None
     (repo / "params.yaml").write_text(text + FOUR_LINES)
     out = dvc(repo, "repro")
     ran = {line.split("'")[1] for line in out.splitlines() if line.startswith("Running stage")}
-    assert ran == {"train@s2_seed1", "evaluate@s2_seed1"}
+    assert ran == {"check", "train@s2_seed1", "evaluate@s2_seed1"}
     from trainer.checkpoint import load_checkpoint
 
     a, b = (load_checkpoint(repo / "models" / e)["config"] for e in ("s2_rice", "s2_seed1"))
