@@ -278,9 +278,10 @@ def test_two_node_cluster_gives_the_same_stores(repo: Path) -> None:
     try:
         cluster.add_node(cpus=1)
         assert cluster.nodes() == 2
-        # One actor per node. torch's results depend on its thread count in the last bits, so
-        # keep the 2 threads of the run before; ray.* re-runs nothing by itself.
-        edit_params(repo, {"ray.actors": 2, "ray.threads_per_actor": 2})
+        # The default pool: one actor per CPU, here one per node, each on the one torch thread
+        # of the run before (a frame's bits depend on the thread count, not on the actors);
+        # ray.* re-runs nothing by itself.
+        edit_params(repo, {"ray.actors": None})
         assert ran(dvc(repo, "repro", env={"RAY_ADDRESS": cluster.address})) == {"check"}
         res = dvc(
             repo,
