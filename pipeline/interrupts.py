@@ -14,6 +14,7 @@ few lines that must not be cut in half (the rename that puts a store in place).
 from __future__ import annotations
 
 import contextlib
+import logging
 import signal
 import sys
 import threading
@@ -102,6 +103,9 @@ def run_command(run: Callable[[], int], label: str, *, debug: bool) -> int:
     """Run a command: a user-caused error is one line on stderr and exit status 2; Ctrl-C,
     SIGTERM and SIGHUP stop it cleanly (its partial output removed) with status 128 + the
     signal's number, even when Python swallowed the first raise inside a finaliser."""
+    # zarr reads on an asyncio loop: when a read fails, the loop's logger reports the reads
+    # still pending, hundreds of lines after the one error line that says what happened.
+    logging.getLogger("asyncio").setLevel(logging.CRITICAL)
     with handle_signals():
         try:
             status = run()

@@ -18,6 +18,7 @@ import numpy as np
 from pipeline import schema
 from pipeline.errors import ConfigError, StoreError
 from pipeline.store import Store
+from pipeline.store.outputs import PICTURE, check_output, claim_output, is_picture
 
 # A small perceptual colour map (viridis anchors) for depth: near is bright.
 _VIRIDIS = np.array(
@@ -111,8 +112,7 @@ class PreviewSource:
         s, cam, kind = self.store, self.camera, self.store.kind
 
         def rows(key: str) -> np.ndarray:
-            arr = s.array(key)
-            return np.stack([np.asarray(arr[int(i)]) for i in indices]).astype(np.float32)
+            return s.read_at(key, indices).astype(np.float32)
 
         rgb = self.rgb_store.frames(cam, indices) if self.rgb_store is not None else None
         mask = depth = None
@@ -162,25 +162,32 @@ def _canvas(rows: list[list[np.ndarray]], titles: list[str], notes: list[str]) -
     return np.asarray(canvas)
 
 
-def write_png(source: PreviewSource, out: Path, frames: int = 8) -> list[int]:
-    """A grid of `frames` frames to `out` (PNG); returns the frame indices drawn."""
+def write_png(
+    source: PreviewSource, out: Path, frames: int = 8, *, force: bool = False
+) -> list[int]:
+    """A grid of `frames` frames to `out` (PNG); returns the frame indices drawn. An existing
+    `out` needs `force` (the output rules of `pipeline.store.outputs`)."""
     from PIL import Image
 
     if out.suffix.lower() != ".png":
         raise ConfigError(f"--out {out}: a grid preview is a .png (a video: --episode N, .mp4)")
+    check_picture(source, out, force)
     indices = grid_indices(source.store, frames)
     p = source.panels(indices)
     picture = _canvas([p.row(i) for i in range(len(indices))], p.titles, p.notes)
-    _atomic(out, lambda tmp: Image.fromarray(picture).save(tmp, format="PNG"))
+    _atomic(source, out, force, lambda tmp: Image.fromarray(picture).save(tmp, format="PNG"))
     return indices
 
 
-def write_mp4(source: PreviewSource, out: Path, episode: int, fps: float = 10.0) -> int:
+def write_mp4(
+    source: PreviewSource, out: Path, episode: int, fps: float = 10.0, *, force: bool = False
+) -> int:
     """Episode `episode` as an MP4 video, one preview row per frame; returns the frame count."""
     import cv2
 
     if out.suffix.lower() != ".mp4":
         raise ConfigError(f"--out {out}: an episode preview is an .mp4")
+    check_picture(source, out, force)
     store = source.store
     if not 0 <= episode < store.n_episodes:
         raise ConfigError(f"--episode {episode}: {store.path} has {store.n_episodes} episodes")
@@ -199,25 +206,61 @@ def write_mp4(source: PreviewSource, out: Path, episode: int, fps: float = 10.0)
                         fourcc = cv2.VideoWriter.fourcc(*"mp4v")
                         writer = cv2.VideoWriter(str(tmp), fourcc, fps, img.shape[1::-1])
                         if not writer.isOpened():
-                            raise StoreError(f"{out}: OpenCV cannot write MP4 video here")
+                            raise StoreError(
+                                f"{out}: OpenCV cannot write MP4 video here (a full disk, or "
+                                "an OpenCV without MP4?); free some space and run again"
+                            )
                     writer.write(np.ascontiguousarray(img[..., ::-1]))
         finally:
             if writer is not None:
                 writer.release()
+        _check_video(out, tmp, sl.stop - sl.start)
 
-    _atomic(out, write, suffix=".mp4")
+    _atomic(source, out, force, write)
     return sl.stop - sl.start
 
 
-def _atomic(out: Path, write: Callable[[Path], None], suffix: str = ".png") -> None:
-    """Write through a temporary sibling, renamed into place: no half-written picture."""
-    import os
+def _check_video(out: Path, tmp: Path, frames: int) -> None:
+    """OpenCV says nothing when a write fails (a full disk): read the count back."""
+    import cv2
 
+    cap = cv2.VideoCapture(str(tmp))
+    try:
+        got = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
+    finally:
+        cap.release()
+    if got != frames:
+        raise StoreError(
+            f"{out}: OpenCV wrote {got} of {frames} frames (a full disk?); free some space and "
+            "run again"
+        )
+
+
+def _inputs(source: PreviewSource) -> list[Path]:
+    return [s.path for s in (source.store, source.rgb_store) if s is not None]
+
+
+def check_picture(source: PreviewSource, out: Path, force: bool) -> None:
+    """The output rules for a picture (`check_output`): not an input, an existing file only
+    with `force` and only if it is a picture, into a folder that exists."""
+    if out.is_dir():
+        raise ConfigError(f"--out {out}: is a folder; give a file name such as {out / 'p.png'}")
     if not out.parent.is_dir():
         raise ConfigError(f"--out {out}: folder {out.parent} does not exist")
-    tmp = out.with_name(f".{out.stem}.partial{suffix}")
-    try:
-        write(tmp)
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
+    check_output(out, inputs=_inputs(source), force=force, owned=is_picture, what=PICTURE)
+
+
+def _atomic(source: PreviewSource, out: Path, force: bool, write: Callable[[Path], None]) -> None:
+    """Write through a partial sibling, renamed into place under the output's lock
+    (`claim_output`): no half-written picture, no two writers, nothing left on an error."""
+    claim = claim_output(
+        out,
+        inputs=_inputs(source),
+        force=force,
+        owned=is_picture,
+        what=PICTURE,
+        suffix=out.suffix,
+    )
+    with claim:
+        write(claim.tmp)
+        claim.commit()

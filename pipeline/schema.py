@@ -8,6 +8,7 @@ Every store's root attributes carry `schema` (its kind), `schema_version` and pr
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -39,6 +40,8 @@ ATTR_SMOKE = "smoke_models"  # True when any model behind the store was a tiny r
 ATTR_GENERATION = "generation"  # a token of what the store holds (StoreWriter._generation)
 ATTR_FILES = "files"  # relative path -> [bytes, crc32c]: every file the commit wrote
 ATTR_STORAGE = "storage"  # array -> {"codec", "lossy", "chunk_rows"}: how the writer stored it
+ATTR_LOWDIM = "lowdim"  # imported and dataset stores: the low-dim arrays under data/
+ATTR_MAPS = "maps"  # imported stores: the per-frame maps under data/ (a simulator's depth, ...)
 
 # Per-camera arrays of derived stores are named after the camera, as robomimic names depth
 # observations (`robot0_eye_in_hand_image` -> `robot0_eye_in_hand_depth`).
@@ -170,7 +173,7 @@ def check_kind(kind: object, version: object) -> str | None:
     """Return why a store of this kind and version cannot be read, or None when it can."""
     if kind not in KINDS:
         return f"kind {kind!r} (expected one of {', '.join(KINDS)})"
-    if version != SCHEMA_VERSION:
+    if type(version) is not int or version != SCHEMA_VERSION:  # JSON `true` is no version 1
         return f"schema_version {version!r} (this s2-pipeline reads version {SCHEMA_VERSION})"
     return None
 
@@ -197,3 +200,108 @@ def provenance(
         attrs[ATTR_CAMERAS] = cameras
     attrs.update(extra)
     return attrs
+
+
+# ---------------------------------------------------------------------------------------------
+# The types of the root attributes
+
+
+@dataclass(frozen=True)
+class AttrType:
+    """What a root attribute (or a field of one) must be: words for messages, and the test."""
+
+    what: str
+    ok: Callable[[Any], bool]
+    fields: tuple[tuple[str, AttrType], ...] = ()  # a mapping's known fields, when present
+    each: AttrType | None = None  # a mapping's every value (role -> record, array -> codec)
+
+
+def _names(v: Any) -> bool:
+    return isinstance(v, list) and all(isinstance(x, str) for x in v)
+
+
+TEXT = AttrType("text", lambda v: isinstance(v, str))
+INTEGER = AttrType("an integer", lambda v: type(v) is int)  # neither a bool nor "16"
+BOOLEAN = AttrType("true or false", lambda v: isinstance(v, bool))
+NAMES = AttrType("a list of names", _names)
+
+
+def mapping(*fields: tuple[str, AttrType], each: AttrType | None = None) -> AttrType:
+    return AttrType("a mapping", lambda v: isinstance(v, dict), tuple(fields), each)
+
+
+def optional(t: AttrType) -> AttrType:
+    return AttrType(f"{t.what} or null", lambda v: v is None or t.ok(v), t.fields, t.each)
+
+
+MAPPING = mapping()
+# What a derived store records of each input (`Store.record`).
+_INPUT = mapping(
+    ("path", TEXT),
+    ("kind", TEXT),
+    ("content", optional(TEXT)),
+    ("source_sha256", optional(TEXT)),
+)
+_CODEC = mapping(("codec", TEXT), ("lossy", BOOLEAN), ("chunk_rows", INTEGER))
+# Every root attribute a reader uses, with its type: checked at open (`check_attributes`), so a
+# damaged or hand-edited attribute is refused by name, never misread (`schema_version: true`
+# as version 1, `chunk_rows: "16"`). Attributes not listed here are the producer's business.
+ATTR_TYPES: dict[str, AttrType] = {
+    ATTR_SCHEMA: TEXT,
+    ATTR_VERSION: INTEGER,
+    ATTR_PRODUCER: mapping(("name", TEXT), ("version", TEXT)),
+    ATTR_PARAMS: MAPPING,
+    ATTR_SOURCE: mapping(("sha256", optional(TEXT)), ("path", TEXT)),
+    ATTR_INPUTS: mapping(each=_INPUT),
+    ATTR_MODELS: mapping(each=mapping(("smoke", BOOLEAN))),
+    ATTR_STORAGE: mapping(each=_CODEC),
+    ATTR_CAMERAS: NAMES,
+    ATTR_LOWDIM: NAMES,
+    ATTR_MAPS: NAMES,
+    ATTR_SMOKE: BOOLEAN,
+    ATTR_GROUND_TRUTH: BOOLEAN,
+    ATTR_GENERATION: TEXT,
+    "channels": NAMES,
+    "variant": TEXT,
+    "prompt": optional(TEXT),
+    "classes": optional(NAMES),
+    "method": TEXT,
+    "segment": optional(MAPPING),
+    "depth": optional(MAPPING),
+    "import_report": MAPPING,
+    "frames_without_detection": mapping(each=INTEGER),
+}
+
+
+def _short(value: Any) -> str:
+    import json
+
+    try:
+        text = json.dumps(value)
+    except (TypeError, ValueError):
+        text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _check_value(where: str, value: Any, t: AttrType) -> str | None:
+    if not t.ok(value):
+        return f"{where} is {_short(value)}, not {t.what}"
+    if not isinstance(value, dict):
+        return None
+    for name, field_type in t.fields:
+        if name in value and (why := _check_value(f"{where}.{name}", value[name], field_type)):
+            return why
+    if t.each is not None:
+        for key, item in value.items():
+            if why := _check_value(f"{where}[{_short(key)}]", item, t.each):
+                return why
+    return None
+
+
+def check_attributes(attrs: dict[str, Any]) -> str | None:
+    """Why the root attributes cannot be read (the first attribute of the wrong type, by name),
+    or None. Absent attributes are not checked here: what a kind requires, its reader asks."""
+    for name, t in ATTR_TYPES.items():
+        if name in attrs and (why := _check_value(f"attribute {name!r}", attrs[name], t)):
+            return why
+    return None

@@ -29,7 +29,7 @@ s2 variant list
 dvc metrics show
 mkdir -p previews
 for dataset in data/datasets/*.zarr; do
-  s2 preview "$dataset" --out "previews/$(basename "$dataset" .zarr).png"
+  s2 preview "$dataset" --out "previews/$(basename "$dataset" .zarr).png" --force
 done
 # The sample recordings come from a simulator that knows every pixel's class and distance: the
 # same stages build the rice variant from that ground truth (no model) into data/ground_truth/
@@ -42,7 +42,7 @@ s2 segment data/imported/scoop_rice.zarr "$gt/rice_mask.zarr" --prompt "$prompt"
   --method ground_truth --force
 s2 assemble "$gt/rice.zarr" --imported data/imported/scoop_rice.zarr \
   --depth "$gt/scoop_rice_depth.zarr" --mask "$gt/rice_mask.zarr" --force
-s2 preview "$gt/rice.zarr" --out previews/rice_ground_truth.png
+s2 preview "$gt/rice.zarr" --out previews/rice_ground_truth.png --force
 models="the models in weights/"
 [ -f weights/detector/s2_smoke_model.json ] && models="smoke models (random weights: noise, by design)"
 echo "demo done: datasets in data/datasets/, previews in previews/"

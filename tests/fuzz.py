@@ -75,10 +75,10 @@ def damaged_copies(
 
 
 class _Worker:
-    def __init__(self, env: dict[str, str], log: Path) -> None:
+    def __init__(self, env: dict[str, str], log: Path, prefix: Sequence[str] = ()) -> None:
         self.log = log.open("ab")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "tests.fuzz_worker"],
+            [*prefix, sys.executable, "-m", "tests.fuzz_worker"],
             cwd=REPO,
             env=env,
             stdin=subprocess.PIPE,
@@ -119,14 +119,17 @@ class _Worker:
 
 
 class Pool:
-    """Warm workers running jobs in parallel; a job past its time limit is a hang."""
+    """Warm workers running jobs in parallel; a job past its time limit is a hang. `prefix`
+    runs each worker under a command (`unshare -rm`: a private mount namespace)."""
 
-    def __init__(self, n: int, env: dict[str, str], log_dir: Path) -> None:
-        self.env, self.log_dir = env, log_dir
+    def __init__(
+        self, n: int, env: dict[str, str], log_dir: Path, prefix: Sequence[str] = ()
+    ) -> None:
+        self.env, self.log_dir, self.prefix = env, log_dir, list(prefix)
         self.workers = [self._spawn(i) for i in range(n)]
 
     def _spawn(self, i: int) -> _Worker:
-        return _Worker(self.env, self.log_dir / f"worker{i}.log")
+        return _Worker(self.env, self.log_dir / f"worker{i}.log", self.prefix)
 
     def map(self, jobs: Sequence[dict[str, Any]], timeout: float = JOB_TIMEOUT) -> list[Any]:
         results: list[Any] = [None] * len(jobs)

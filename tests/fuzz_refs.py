@@ -79,6 +79,24 @@ def store_consistent(path: str) -> dict[str, Any]:
     return {"equal": True, "why": "", "frames": store.n_frames}
 
 
+def on_small_disk(disk: str, size: str, inodes: int, argv: list[str]) -> dict[str, Any]:
+    """`s2 ARGV` with `disk` a tmpfs of `size` bytes and `inodes` inodes (a worker started in
+    a private mount namespace: `unshare -rm`); the run as a `cli` job's, and what it left on
+    the disk."""
+    import subprocess
+
+    from tests.fuzz_worker import run_cli
+
+    opts = f"size={size},nr_inodes={inodes}"
+    subprocess.run(["mount", "-t", "tmpfs", "-o", opts, "tmpfs", disk], check=True)
+    try:
+        result = run_cli(argv)
+        result["left"] = sorted(p.name for p in Path(disk).iterdir())
+    finally:
+        subprocess.run(["umount", "-l", disk], check=False)
+    return result
+
+
 def rewrite_bag(src: str, fmt: str, dst: str) -> dict[str, Any]:
     """Write every message rosbags can read from `src` into a clean bag at `dst`."""
     from rosbags.highlevel import AnyReader

@@ -47,7 +47,7 @@ class Source:
 
     def read(self, start: int, stop: int) -> np.ndarray:
         """Frames [start, stop) as the trainer holds them: channels taken, resized."""
-        block = np.asarray(self.store.array(self.image_key)[start:stop])
+        block = self.store.read_rows(self.image_key, slice(start, stop))
         if self.channels is not None:
             block = block[:, self.channels]
         return resize_frames(block, self.size, self.rgb)

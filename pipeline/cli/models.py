@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.cli.options import Groups
+from pipeline.cli.options import PICTURE_FORCE_HELP, Groups
 from pipeline.config import (
     DepthConfig,
     ModelsConfig,
@@ -103,6 +103,7 @@ def _add_features(groups: Groups) -> None:
     f.add_argument("--box-threshold", type=float, help="override segment.box_threshold")
     f.add_argument("--text-threshold", type=float, help="override segment.text_threshold")
     f.add_argument("--device", help="override the device (auto, cpu, cuda, cuda:N)")
+    f.add_argument("--force", action="store_true", help=PICTURE_FORCE_HELP)
     f.set_defaults(func=_cmd_features)
 
 
@@ -197,11 +198,12 @@ def read_store_frames(
     return store.frames(camera, frames), frames, camera
 
 
-def check_picture_path(out: Path, source: Path) -> None:
-    """Before any model runs: a folder to write into, a format PIL writes, not the input."""
+def check_picture_path(out: Path, source: Path, force: bool = False) -> None:
+    """Before any model runs: a folder to write into, a format PIL writes, not the input, and
+    an existing picture only with --force (`check_output`, the one rule)."""
     from PIL import Image
 
-    from pipeline.store.outputs import check_inputs
+    from pipeline.store.outputs import PICTURE, check_inputs, check_output, is_picture
 
     check_inputs(out, [source])
     if out.is_dir():
@@ -214,6 +216,7 @@ def check_picture_path(out: Path, source: Path) -> None:
             f"--out {out}: {out.suffix or 'no extension'} is not a picture format that can be "
             "written; use .png or .jpg"
         )
+    check_output(out, inputs=[source], force=force, owned=is_picture, what=PICTURE)
 
 
 def _cmd_features(args: argparse.Namespace) -> int:
@@ -221,7 +224,7 @@ def _cmd_features(args: argparse.Namespace) -> int:
 
     _quiet_transformers()
     params = _params(args.params)
-    check_picture_path(args.out, args.input)
+    check_picture_path(args.out, args.input, args.force)
     flags = {"box_threshold": args.box_threshold, "text_threshold": args.text_threshold}
     given = {k: v for k, v in [*flags.items(), ("device", args.device)] if v is not None}
     # The same validation as params.yaml's segment/depth sections: one set of ranges.
@@ -249,12 +252,19 @@ def _cmd_features(args: argparse.Namespace) -> int:
     except SourceError as exc:  # frames the models cannot take: say where they came from
         raise SourceError(f"{args.input}: {exc}") from exc
     picture = render(frames, result.mask, z_d, result, smoke=smoke)
-    tmp = args.out.with_name(f".{args.out.name}.partial{args.out.suffix}")
-    try:
-        picture.save(tmp)
-        tmp.replace(args.out)
-    finally:
-        tmp.unlink(missing_ok=True)
+    from pipeline.store.outputs import PICTURE, claim_output, is_picture
+
+    claim = claim_output(
+        args.out,
+        inputs=[args.input],
+        force=args.force,
+        owned=is_picture,
+        what=PICTURE,
+        suffix=args.out.suffix,
+    )
+    with claim:  # written whole into a partial sibling, renamed into place
+        picture.save(claim.tmp)
+        claim.commit()
     for i, name in enumerate(names):
         det = result.detections(i)
         found = ", ".join(

@@ -14,7 +14,7 @@ import json
 from pathlib import Path
 
 from pipeline import config
-from pipeline.cli.options import Groups
+from pipeline.cli.options import PICTURE_FORCE_HELP, Groups
 from pipeline.config import Params
 
 
@@ -171,6 +171,7 @@ def _add_preview(groups: Groups) -> None:
         type=Path,
         help="the imported store with the RGB frames, when not where the store's provenance says",
     )
+    p.add_argument("--force", action="store_true", help=PICTURE_FORCE_HELP)
     p.set_defaults(func=_cmd_preview)
 
 
@@ -280,10 +281,10 @@ def _cmd_preview(args: argparse.Namespace) -> int:
         raise config.ConfigError(f"--frames is {args.frames}; it must be at least 1")
     source = PreviewSource(args.store, args.camera, args.imported)
     if args.episode is not None:
-        n = write_mp4(source, args.out, args.episode, args.fps)
+        n = write_mp4(source, args.out, args.episode, args.fps, force=args.force)
         print(f"wrote {args.out} (episode {args.episode}, {n} frames, {source.camera})")
     else:
-        indices = write_png(source, args.out, args.frames)
+        indices = write_png(source, args.out, args.frames, force=args.force)
         print(f"wrote {args.out} ({len(indices)} frames of {source.camera})")
     if source.rgb_store is None:
         print("note: no RGB (the imported store was not found; pass --imported PATH)")

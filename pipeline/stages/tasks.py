@@ -36,7 +36,10 @@ class _Worker:
         self.lock = threading.Lock()
 
     def frames(self, item: WorkItem) -> dict[str, np.ndarray]:
-        return {c: np.asarray(self.store.array(c)[item.start : item.stop]) for c in self.cameras}
+        """The item's frames of each camera; a shard that does not decode is a StoreError
+        naming the store, the array and the file."""
+        rows = slice(item.start, item.stop)
+        return {c: self.store.read_rows(c, rows) for c in self.cameras}
 
 
 @dataclass(frozen=True)

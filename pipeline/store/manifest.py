@@ -71,7 +71,7 @@ def parse(store: Path, value: object) -> Manifest | None:
         isinstance(k, str)
         and isinstance(v, list)
         and len(v) == 2
-        and isinstance(v[0], int)
+        and type(v[0]) is int  # not a bool: JSON `true` is no size
         and isinstance(v[1], str)
         for k, v in value.items()
     )

@@ -17,6 +17,12 @@ writers) claims its output here, so the rules live once:
 - The work goes into a partial sibling; `commit` re-checks the output, then swaps the partial
   in with one atomic rename (Linux `renameat2`: `RENAME_EXCHANGE` / `RENAME_NOREPLACE`; two
   renames elsewhere) and removes what was replaced, so no `.old-*` stays behind.
+- A writer killed with kill -9 leaves its partial and its lock file; nothing of this project
+  runs when DVC then restores the output from its run-cache. So, before the lock is taken, the
+  output's folder ignores those names when it lies in a git work tree (`ignore_leftovers`: a
+  `.gitignore` block, unless git already ignores them), and every later claim or reader of the
+  output removes what a dead writer left (`sweep_leftovers`).
+- An OSError while writing (a full disk) names the output, and the file inside it.
 """
 
 from __future__ import annotations
@@ -28,9 +34,11 @@ import ctypes.util
 import datetime
 import errno
 import fcntl
+import glob
 import json
 import logging
 import os
+import re
 import shutil
 import socket
 import sys
@@ -48,6 +56,7 @@ log = logging.getLogger(__name__)
 
 PRODUCER = "s2-pipeline"
 PARTIAL = ".partial-"
+_ZARR_TMP = re.compile(r"zarr\.[0-9a-f]{32}\.partial$")  # zarr writes zarr.json through one
 Owned = Callable[[Path], bool]  # "did this project write what is at this path?"
 
 
@@ -139,6 +148,8 @@ def check_output(
     what: str = "store",
 ) -> None:
     """Every rule that can be checked without writing: inputs, existence, --force, the folder.
+    `what` names what `owned` recognises: "store" (one written by s2-pipeline), or a whole
+    phrase ("a picture or video file") where `owned` does not ask who wrote it.
 
     Importers call it before their (slow) checks of the input; `claim_output` calls it again
     under the lock, and `OutputClaim.commit` once more before the rename.
@@ -150,8 +161,12 @@ def check_output(
             raise StoreError(f"{out}: already exists; pass --force to replace it")
         why = _not_replaceable(out, owned)
         if why:
+            if what.startswith(("a ", "an ")):  # a whole phrase: not "written by s2-pipeline"
+                why, only = f"it is {describe(out)}", what
+            else:
+                only = f"a {what} written by s2-pipeline"
             raise StoreError(
-                f"{out}: --force replaces only a {what} written by s2-pipeline, and {why}; "
+                f"{out}: --force replaces only {only}, and {why}; "
                 "remove it yourself or choose another output"
             )
     parent = out.parent
@@ -179,6 +194,30 @@ def _holder(text: str) -> str:
         return "a process that has not said who it is yet"
 
 
+def _same_file(path: Path, f: IO[str]) -> bool:
+    """Is the open file `f` still the one at `path` (not removed or replaced meanwhile)?"""
+    try:
+        st, held = os.stat(path), os.fstat(f.fileno())
+    except OSError:
+        return False
+    return (st.st_dev, st.st_ino) == (held.st_dev, held.st_ino)
+
+
+def _dead_writer(note: str) -> bool:
+    """Does the lock note name a process of this host that is gone? (Its lock, then, is held
+    for a moment by a sweep removing what it left, `sweep_leftovers`.)"""
+    try:
+        info = json.loads(note)
+        if info["host"] != socket.gethostname():
+            return False
+        os.kill(int(info["pid"]), 0)
+    except ProcessLookupError:
+        return True
+    except (ValueError, KeyError, TypeError, OSError, OverflowError):
+        return False
+    return False
+
+
 class OutputLock:
     """An exclusive advisory lock on one output, held while its writer runs."""
 
@@ -188,6 +227,7 @@ class OutputLock:
         self.file: IO[str] | None = None
 
     def acquire(self) -> None:
+        waits = 0
         while True:
             try:
                 f = open(self.path, "a+")  # noqa: SIM115 - held open as the lock itself
@@ -199,22 +239,26 @@ class OutputLock:
                 fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError as exc:
                 f.seek(0)
-                holder = _holder(f.read())
+                note = f.read()
+                holder = _holder(note)
+                gone = not _same_file(self.path, f)  # its holder (a sweep) just removed it
                 f.close()
                 if exc.errno not in (errno.EAGAIN, errno.EACCES):
                     raise StoreError(
                         f"{self.out}: cannot lock it ({os_error_message(exc, self.path)})"
                     ) from None
+                if gone:
+                    continue
+                if _dead_writer(note) and waits < 50:  # a sweep holds it for a moment
+                    waits += 1
+                    time.sleep(0.01)
+                    continue
                 raise StoreError(
                     f"{self.out}: another s2 process is writing it ({holder}); wait for it to "
                     f"finish, or stop it (if that process is gone, remove {self.path})"
                 ) from None
             # The previous holder may have removed the file between our open and our lock.
-            try:
-                same = os.stat(self.path).st_ino == os.fstat(f.fileno()).st_ino
-            except FileNotFoundError:
-                same = False
-            if same:
+            if _same_file(self.path, f):
                 break
             f.close()
         self.file = f
@@ -237,6 +281,154 @@ class OutputLock:
             os.unlink(self.path)  # while still locked, so no one locks a file about to go
         self.file.close()
         self.file = None
+
+
+# ---------------------------------------------------------------------------------------------
+# What killed writers leave: ignored by git, removed by whoever comes next
+
+LEFTOVER_PATTERNS = (f".*{PARTIAL}*", ".*.lock", ".*.old-*")  # the names beside an output
+_IGNORE_NOTE = "# s2-pipeline: partial outputs and locks of running (or killed) writers"
+
+
+_LEFTOVER = re.compile(r"^\.(?P<name>.+)\.(?:partial-.+|old-.+|lock)$")
+
+
+def _leftovers(out: Path) -> list[Path]:
+    """Partial and replaced copies of `out` beside it (`.<name>.partial-*`, `.<name>.old-*`)."""
+    try:
+        found = [
+            p
+            for pattern in (PARTIAL, ".old-")
+            for p in out.parent.glob(f".{glob.escape(out.name)}{pattern}*")
+        ]
+    except OSError:
+        return []
+    return sorted(p for p in found if (m := _LEFTOVER.match(p.name)) and m["name"] == out.name)
+
+
+def _our_note(f: IO[str]) -> bool:
+    """Is the lock file `f` one of ours: empty (killed before its note) or our JSON note?"""
+    try:
+        text = f.read(4096)
+        info = json.loads(text) if text.strip() else {"pid": None, "host": None}
+    except (OSError, ValueError):
+        return False
+    return isinstance(info, dict) and {"pid", "host"} <= info.keys()
+
+
+def sweep_leftovers(out: str | Path) -> None:
+    """Remove what a killed writer of `out` left beside it: its partial copies and its lock
+    file, when no live process holds that lock (the kernel releases a dead holder's `flock`).
+    Readers and claims call it, so the first s2 process to open the folder after a kill cleans
+    it, including after DVC restored the output from its run-cache without running anything.
+    A live writer's lock is never taken, so a running writer is never disturbed; a lock file
+    that is not one of ours is left alone."""
+    out = Path(out)
+    lock = lock_path(out)
+    stale = _leftovers(out)
+    if not os.path.lexists(lock):
+        # A writer holds its lock file for its partial's whole life: without one, they are stale.
+        for path in stale:
+            log.info("removing %s, left by a writer that was killed", path)
+            remove(path)
+        return
+    try:
+        f = open(lock)  # noqa: SIM115 - closed below
+    except OSError:
+        return
+    try:
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            return  # held: its writer is alive
+        if not _same_file(lock, f) or not _our_note(f):
+            return  # a new writer's lock took its place meanwhile, or someone else's file
+        stale = _leftovers(out)  # under the lock: every one of them is a dead writer's
+        with contextlib.suppress(OSError):
+            os.unlink(lock)  # while locked, as `OutputLock.release` does
+    finally:
+        f.close()
+    log.info("removing %s, left by a writer that was killed", lock)
+    for path in stale:
+        log.info("removing %s, left by a writer that was killed", path)
+        remove(path)
+
+
+def sweep_folder(folder: str | Path) -> None:
+    """`sweep_leftovers` for every output of `folder` that has leftovers beside it (one
+    listing of the folder): a store's reader cleans its neighbours too, such as the partial
+    of a first run killed before its output ever existed."""
+    folder = Path(folder)
+    try:
+        names = os.listdir(folder)
+    except OSError:
+        return
+    for name in sorted({m["name"] for n in names if (m := _LEFTOVER.match(n))}):
+        sweep_leftovers(folder / name)
+
+
+def _git_work_tree(folder: Path) -> bool:
+    return any(os.path.lexists(p / ".git") for p in (folder, *folder.parents))
+
+
+def ignore_leftovers(folder: Path) -> None:
+    """Make git ignore the leftover names (`LEFTOVER_PATTERNS`) in `folder`, when it lies in a
+    git work tree and git does not ignore them yet: a block appended to `folder/.gitignore`
+    (created if need be, beside the output names DVC writes there). A lock file or partial of a
+    killed writer then never shows in `git status`. Best effort: a failure only logs."""
+    import subprocess
+
+    folder = _resolved(folder)
+    if not _git_work_tree(folder):
+        return
+    probes = [".s2-probe.partial-0", ".s2-probe.lock", ".s2-probe.old-0"]
+    try:
+        run = subprocess.run(
+            ["git", "check-ignore", "--", *probes],
+            cwd=folder,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return
+    if run.returncode not in (0, 1) or len(run.stdout.split()) == len(probes):
+        return  # not a work tree after all (128), or every name is ignored already
+    path = folder / ".gitignore"
+    try:
+        text = path.read_text() if path.exists() else ""
+        block = "\n".join([_IGNORE_NOTE, *LEFTOVER_PATTERNS]) + "\n"
+        if _IGNORE_NOTE in text:
+            return
+        tmp = folder / f".gitignore.s2-{uuid.uuid4().hex[:8]}"
+        tmp.write_text(text + ("\n" if text and not text.endswith("\n") else "") + block)
+        os.replace(tmp, path)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        log.warning("could not write %s: %s", path, os_error_message(exc, path))
+
+
+def _hdf5_errno(exc: BaseException) -> int | None:
+    """The errno in an HDF5 library error (h5py raises a RuntimeError when a write fails at
+    close: `... file write failed: ..., errno = 28, error message = 'No space left ...'`)."""
+    found = re.search(r"\berrno = (\d+)", str(exc))
+    return int(found[1]) if found and int(found[1]) else None
+
+
+def writing_failed(out: Path, exc: OSError, tmp: Path | None = None) -> StoreError:
+    """An OSError while writing `out` (into its partial `tmp`), naming `out` and the file in
+    it, never the hidden partial's own name: `x.zarr: writing data/a/zarr.json failed: ...`."""
+    names = [n for n in (exc.filename, exc.filename2) if n is not None]
+    inside = []
+    for name in names:
+        p = Path(os.fsdecode(name))
+        if tmp is not None and (p == tmp or tmp in p.parents):
+            rel = p.relative_to(tmp).as_posix()
+            inside.append(_ZARR_TMP.sub("zarr.json", rel) if rel != "." else "")
+    at = next((f" {r}" for r in inside if r), "")
+    plain = OSError(exc.errno, exc.strerror) if inside or not names else exc
+    return StoreError(f"{out}: writing{at} failed: {os_error_message(plain)}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -354,11 +546,14 @@ class OutputClaim:
         force: bool = False,
         owned: Owned = is_store,
         what: str = "store",
+        suffix: str = "",
     ) -> None:
         self.out = Path(out)
         self.inputs = [Path(p) for p in inputs]
         self.force, self.owned, self.what = force, owned, what
         check_output(self.out, inputs=self.inputs, force=force, owned=owned, what=what)
+        ignore_leftovers(self.out.parent)  # before the lock file and the partial exist
+        sweep_folder(self.out.parent)  # what killed writers left here
         self.lock = OutputLock(self.out)
         try:
             # Signals wait while the lock is taken, so a lock file is never left half-made.
@@ -370,16 +565,17 @@ class OutputClaim:
         except BaseException:
             self.lock.release()
             raise
-        self.tmp = self.out.parent / f".{self.out.name}{PARTIAL}{uuid.uuid4().hex[:8]}"
+        # `suffix`: a picture's extension, by which its writer picks the format.
+        name = f".{self.out.name}{PARTIAL}{uuid.uuid4().hex[:8]}{suffix}"
+        self.tmp = self.out.parent / name
         self.committed = False
 
     def _remove_stale(self) -> None:
         """Partial and replaced outputs left by killed writers: ours to remove, as we hold the
         lock, so their writers are gone."""
-        for pattern in (PARTIAL, ".old-"):
-            for stale in self.out.parent.glob(f".{self.out.name}{pattern}*"):
-                log.info("removing %s, left by a writer that was killed", stale)
-                remove(stale)
+        for stale in _leftovers(self.out):
+            log.info("removing %s, left by a writer that was killed", stale)
+            remove(stale)
 
     def commit(self) -> Path:
         """Re-check the output and put the partial in its place, atomically."""
@@ -420,6 +616,10 @@ class OutputClaim:
         tb: TracebackType | None,
     ) -> None:
         self.close()
+        if isinstance(exc, OSError):  # a full disk, say: name the output, not the partial
+            raise writing_failed(self.out, exc, self.tmp) from exc
+        if isinstance(exc, RuntimeError) and (code := _hdf5_errno(exc)):
+            raise writing_failed(self.out, OSError(code, os.strerror(code)), self.tmp) from exc
 
 
 def claim_output(
@@ -429,6 +629,28 @@ def claim_output(
     force: bool = False,
     owned: Owned = is_store,
     what: str = "store",
+    suffix: str = "",
 ) -> OutputClaim:
     """Check and lock `out` for writing; see `OutputClaim`."""
-    return OutputClaim(out, inputs=inputs, force=force, owned=owned, what=what)
+    return OutputClaim(out, inputs=inputs, force=force, owned=owned, what=what, suffix=suffix)
+
+
+_PICTURE_MAGIC = (b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff", b"GIF8", b"BM", b"II*\x00", b"MM\x00*")
+
+
+PICTURE = "a picture or video file (PNG, JPEG, MP4, ...)"  # what `is_picture` recognises
+
+
+def is_picture(path: Path) -> bool:
+    """A picture or a video file (PNG, JPEG, GIF, BMP, TIFF, WebP, MP4 / QuickTime), by its
+    first bytes: what `--force` may replace where `s2 features` or `s2 preview` writes; a
+    folder, a text file, a store are never replaced."""
+    try:
+        if not path.is_file():
+            return False
+        with path.open("rb") as f:
+            head = f.read(12)
+    except OSError:
+        return False
+    webp = head[:4] == b"RIFF" and head[8:12] == b"WEBP"
+    return head.startswith(_PICTURE_MAGIC) or webp or head[4:8] == b"ftyp"

@@ -1,12 +1,15 @@
 """Reading schema-v1 stores: `Store`, and what it checks before and while it reads.
 
 At open, everything the metadata can tell is checked, so a damaged or hand-edited store is
-refused with one line before any frame is read: `meta/episode_ends` is one-dimensional,
-integer, strictly increasing and ends exactly where every `data/` array does; episode names and
-instructions have one entry per episode; filter keys name existing episodes; the `cameras`
-attribute is a list of names; kinds and versions it does not know are refused. Every read is
-guarded: a read that fails is damage ("rebuild it"), or replacement when the identity of the
-store's `zarr.json` changed meanwhile (`pipeline.store.identity`), never old and new frames mixed.
+refused with one line before any frame is read: every root attribute a reader uses has its
+type (`schema.check_attributes`: `schema_version: true` is not version 1); the arrays the
+attributes name are there (`cameras`, `lowdim`, `maps`); `meta/episode_ends` is
+one-dimensional, integer, strictly increasing and ends exactly where every `data/` array does;
+episode names and instructions have one entry per episode; filter keys name existing episodes;
+kinds and versions it does not know are refused. Every read is guarded: a read that fails is
+damage, named by store, array and file ("fetch it again or rebuild it"), or replacement when
+the identity of the store's `zarr.json` changed meanwhile (`pipeline.store.identity`), never
+old and new frames mixed.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from pipeline import schema
 from pipeline.errors import StoreError
 from pipeline.store import manifest
 from pipeline.store.identity import first_line, identity, replaced_message
+from pipeline.store.outputs import sweep_folder
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +44,8 @@ class Store:
 
     def __init__(self, path: str | Path, kind: str | None = None) -> None:
         self.path = Path(path)
+        # What killed writers left beside this store (and its neighbours), if they are gone.
+        sweep_folder(self.path.parent)
         if not (self.path / "zarr.json").is_file():
             reason = "it does not exist" if not self.path.exists() else "no zarr.json"
             raise StoreError(f"{self.path}: not a zarr store ({reason})")
@@ -52,6 +58,8 @@ class Store:
                 f"{self.path}: cannot open as zarr v3 ({first_line(exc)}); the "
                 "store is damaged: rebuild it"
             ) from None
+        if bad := schema.check_attributes(self.attrs):
+            raise _bad(self, bad)
         found = self.attrs.get(schema.ATTR_SCHEMA)
         why = schema.check_kind(found, self.attrs.get(schema.ATTR_VERSION))
         if why:
@@ -69,13 +77,9 @@ class Store:
             )
         else:
             manifest.check(self.path, self.files)
-        missing = [
-            n
-            for n in (schema.EPISODE_ENDS, *schema.required_arrays(self.kind, self.attrs))
-            if not self._has(n)
-        ]
-        if missing:
-            raise StoreError(f"{self.path}: {found} store lacks {', '.join(missing)}")
+        if not self._has(schema.EPISODE_ENDS):
+            raise StoreError(f"{self.path}: {found} store lacks {schema.EPISODE_ENDS}")
+        _check_named_arrays(self)
         self.episode_ends: np.ndarray = _check_episode_ends(self, self.read(schema.EPISODE_ENDS))
         _validate(self)
 
@@ -106,14 +110,32 @@ class Store:
     def read(self, name: str) -> np.ndarray:
         """The whole of a (small) array, e.g. one under meta/."""
         arr = self.array(name)
-        return _guarded(self, name, lambda: np.asarray(arr[...]))
+        rows = slice(0, arr.shape[0]) if arr.ndim else None
+        return _guarded(self, arr.path, lambda: np.asarray(arr[...]), (arr, rows))
 
     def read_rows(self, name: str, rows: slice) -> np.ndarray:
-        """Rows of an array, checked: a damaged chunk or a replaced store is a StoreError."""
+        """Rows of an array, checked: a damaged chunk or a replaced store is a StoreError
+        naming the array and the file."""
         arr = self.array(name)
         return _guarded(
-            self, f"{arr.path}[{rows.start}:{rows.stop}]", lambda: np.asarray(arr[rows])
+            self,
+            f"{arr.path}[{rows.start}:{rows.stop}]",
+            lambda: np.asarray(arr[rows]),
+            (arr, rows),
         )
+
+    def read_at(self, name: str, indices: Sequence[int]) -> np.ndarray:
+        """Rows of an array by index (a preview's frames), checked as `read_rows` is."""
+        arr = self.array(name)
+        if not len(indices):
+            return np.zeros((0, *arr.shape[1:]), arr.dtype)
+
+        def row(i: int) -> np.ndarray:
+            return _guarded(
+                self, f"{arr.path}[{i}]", lambda: np.asarray(arr[i]), (arr, slice(i, i + 1))
+            )
+
+        return np.stack([row(int(i)) for i in indices])
 
     def data_keys(self) -> list[str]:
         def keys() -> list[str]:
@@ -155,11 +177,7 @@ class Store:
         """Camera arrays: uint8 (T, H, W, 3) under data/, in the order the store lists them."""
         listed = self.attrs.get(schema.ATTR_CAMERAS)
         keys = self.data_keys()
-        found = [
-            k
-            for k in keys
-            if (a := self.array(k)).ndim == 4 and a.shape[-1] == 3 and a.dtype == np.uint8
-        ]
+        found = [k for k in keys if _is_camera(self.array(k))]
         if isinstance(listed, list) and self.kind == "imported":
             return [c for c in listed if c in found] + [c for c in found if c not in listed]
         return found
@@ -195,13 +213,7 @@ class Store:
         bad = [i for i in indices if not 0 <= i < arr.shape[0]]
         if bad:
             raise StoreError(f"{self.path}: frame {bad[0]} is out of range ({arr.shape[0]} frames)")
-        if not len(indices):
-            return np.zeros((0, *arr.shape[1:]), np.uint8)
-        return _guarded(
-            self,
-            f"frames of {camera}",
-            lambda: np.stack([np.asarray(arr[int(i)]) for i in indices]),
-        )
+        return self.read_at(camera, indices)
 
     def stats(self, array: str) -> dict[str, np.ndarray]:
         """The per-episode statistics of `array` (`pipeline.store.stats`), as stored."""
@@ -281,8 +293,14 @@ class Store:
         return total
 
 
-def _guarded(store: Store, what: str, read: Callable[[], T]) -> T:
+def _guarded(
+    store: Store,
+    what: str,
+    read: Callable[[], T],
+    where: tuple[zarr.Array, slice | None] | None = None,
+) -> T:
     """Run `read` and check that the store is still the one opened; errors as StoreError.
+    `where`: the array and rows being read, so that a failure names the file at fault.
     zarr's warnings about foreign files in the folder are not the reader's business."""
     try:
         with warnings.catch_warnings():
@@ -292,12 +310,59 @@ def _guarded(store: Store, what: str, read: Callable[[], T]) -> T:
         raise
     except Exception as exc:  # zarr and the codecs raise many types for damaged data
         store.check_current()
+        if where is not None:
+            raise _damaged_file(store, what, *where, exc) from None
         raise StoreError(
             f"{store.path}: cannot read {what}: the store is damaged ({first_line(exc)}); "
             "rebuild it"
-        ) from exc
+        ) from None
     store.check_current()
     return value
+
+
+def _shard_files(arr: zarr.Array, rows: slice | None) -> list[tuple[str, slice | None]]:
+    """The files (relative to the store) holding `rows` of `arr`, each with its rows. Shards
+    (or chunks) cover whole rows, so the file of row r is shard r // shard_rows, 0, 0, ..."""
+    if rows is None or arr.ndim == 0:
+        key = arr.metadata.encode_chunk_key(())
+        return [(f"{arr.path}/{key}", None)]
+    step = max(1, (arr.shards or arr.chunks)[0])
+    out: list[tuple[str, slice | None]] = []
+    for i in range(rows.start // step, max(rows.start, rows.stop - 1) // step + 1):
+        key = arr.metadata.encode_chunk_key((i, *(0,) * (arr.ndim - 1)))
+        span = slice(max(rows.start, i * step), min(rows.stop, (i + 1) * step))
+        out.append((f"{arr.path}/{key}", span))
+    return out
+
+
+def _damaged_file(
+    store: Store, what: str, arr: zarr.Array, rows: slice | None, exc: Exception
+) -> StoreError:
+    """The error of a read that failed, naming the store, the array and the file: the file
+    whose checksum differs from the commit's record, else the first whose rows do not decode."""
+    files = _shard_files(arr, rows)
+    if store.files is not None:
+        for rel, _ in files:
+            if rel in store.files:
+                try:
+                    manifest.check(store.path, {rel: store.files[rel]}, checksums=True)
+                except StoreError as damage:
+                    return damage
+    culprit, why = files[0][0], first_line(exc)
+    for rel, span in files if len(files) > 1 else []:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", ZarrUserWarning)
+                np.asarray(arr[span] if span is not None else arr[...])
+        except Exception as one:  # the same kinds as above
+            culprit, why = rel, first_line(one)
+            break
+    if why.startswith("Stored and computed checksum do not match"):  # zarr's, with raw bytes
+        why = "its shard index fails its CRC-32C"
+    return StoreError(
+        f"{store.path}: cannot read {what}: {arr.path}'s file {culprit} does not decode "
+        f"({why}); the store is damaged: fetch it again or rebuild it"
+    )
 
 
 def _bad(store: Store, what: str) -> StoreError:
@@ -319,13 +384,48 @@ def _check_episode_ends(store: Store, ends: np.ndarray) -> np.ndarray:
     return ends.astype(np.int64)
 
 
+def _check_named_arrays(store: Store) -> None:
+    """The arrays the attributes name are there: an imported store's `cameras` (camera frames),
+    `lowdim` and `maps`, a dataset's `lowdim`; each camera's array of a derived store; actions."""
+    keys = set(store.data_keys())
+    if schema.ACTION.removeprefix(f"{schema.DATA}/") not in keys and store.kind in (
+        "imported",
+        "dataset",
+    ):
+        raise StoreError(f"{store.path}: {store.kind} store lacks {schema.ACTION}")
+    listed = [schema.ATTR_LOWDIM] + (
+        [schema.ATTR_CAMERAS, schema.ATTR_MAPS] if store.kind == "imported" else []
+    )
+    for attr in listed:
+        for name in store.attrs.get(attr) or []:
+            if name not in keys:
+                raise _bad(
+                    store,
+                    f"attribute {attr!r} names {name!r}, which is not an array under "
+                    f"{schema.DATA}/ (it has {', '.join(sorted(keys)) or 'none'})",
+                )
+            if attr == schema.ATTR_CAMERAS and not _is_camera(store.array(name)):
+                a = store.array(name)
+                raise _bad(
+                    store,
+                    f"attribute {attr!r} names {name!r}, which is {a.dtype} {a.shape}, not "
+                    "uint8 (T, H, W, 3) camera frames",
+                )
+    for need in schema.required_arrays(store.kind, store.attrs):
+        if need != schema.ACTION and need.removeprefix(f"{schema.DATA}/") not in keys:
+            raise _bad(
+                store,
+                f"{store.kind} store lacks {need}, the array of a camera its attribute "
+                f"{schema.ATTR_CAMERAS!r} names",
+            )
+
+
+def _is_camera(arr: zarr.Array) -> bool:
+    return arr.ndim == 4 and arr.shape[-1] == 3 and arr.dtype == np.uint8
+
+
 def _validate(store: Store) -> None:
     """Everything the metadata can tell, checked before any frame is read."""
-    cams = store.attrs.get(schema.ATTR_CAMERAS)
-    if cams is not None and not (isinstance(cams, list) and all(isinstance(c, str) for c in cams)):
-        raise _bad(
-            store, f"attribute {schema.ATTR_CAMERAS!r} is {str(cams)[:60]}, not a list of names"
-        )
     frames, episodes = store.n_frames, store.n_episodes
     for key in store.data_keys():
         arr = store.array(key)

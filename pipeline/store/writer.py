@@ -29,9 +29,9 @@ import zarr
 
 from pipeline import __version__, interrupts, schema
 from pipeline.config import StorageConfig
-from pipeline.errors import StoreError, os_error_message
+from pipeline.errors import StoreError
 from pipeline.store import codecs, manifest
-from pipeline.store.outputs import claim_output
+from pipeline.store.outputs import claim_output, writing_failed
 from pipeline.store.reader import Store
 
 _EMPTY = np.uint64(2**64 - 1)
@@ -220,9 +220,8 @@ class StoreWriter:
             if claim is not None:
                 claim.close()  # removes whatever of the partial was made, releases the lock
             if isinstance(exc, OSError):
-                raise StoreError(
-                    f"{self.path}: cannot start writing: {os_error_message(exc)}"
-                ) from None
+                tmp = claim.tmp if claim is not None else None
+                raise writing_failed(self.path, exc, tmp) from None
             raise
 
     def _write_shards(self) -> None:
@@ -246,8 +245,9 @@ class StoreWriter:
         interrupts.check()
         if self._error is not None:
             err = self._error
-            why = os_error_message(err) if isinstance(err, OSError) else str(err)
-            raise StoreError(f"{self.path}: writing failed: {why}") from err
+            if isinstance(err, OSError):
+                raise writing_failed(self.path, err, self.tmp) from err
+            raise StoreError(f"{self.path}: writing failed: {err}") from err
 
     def add_array(self, name: str, row_shape: Sequence[int], dtype: Any) -> None:
         """Declare a per-frame array `data/<name>` with rows of `row_shape`."""
@@ -365,7 +365,7 @@ class StoreWriter:
         try:
             yield
         except OSError as exc:
-            raise StoreError(f"{self.path}: writing failed: {os_error_message(exc)}") from exc
+            raise writing_failed(self.path, exc, self.tmp) from exc
 
     def _generation(self, attrs: dict[str, Any]) -> str:
         """A token naming what this store holds: the same inputs, params and code give the same

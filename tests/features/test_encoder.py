@@ -223,8 +223,13 @@ def test_cli_features_on_an_image(
     with Image.open(out) as im:
         scale = -(-256 // 40)
         assert im.size == (3 * 56 * scale, 40 * scale + 14)
-    assert main([*argv, "--models-dir", str(tmp_path / "none")]) == 2
+    before = out.read_bytes()
+    assert main([*argv, "--models-dir", str(tiny)]) == 2  # the picture is there: --force
+    assert "out.png: already exists; pass --force" in capsys.readouterr().err
+    assert out.read_bytes() == before
+    assert main([*argv, "--models-dir", str(tmp_path / "none"), "--force"]) == 2
     assert "s2 models download" in capsys.readouterr().err
+    assert out.read_bytes() == before
 
 
 def test_cli_features_on_a_store(
@@ -244,6 +249,7 @@ def test_cli_features_on_a_store(
     assert "agentview_image[4]" in capsys.readouterr().out
     with Image.open(out) as im:
         assert im.size[1] == 2 * 40 * -(-256 // 40) + 14
+    argv.append("--force")  # s.png exists now
     assert main([*argv, "--models-dir", str(tiny), "--frames", "9"]) == 2
     assert "out of range" in capsys.readouterr().err
     assert main([*argv, "--models-dir", str(tiny), "--camera", "nope"]) == 2

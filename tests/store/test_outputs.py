@@ -197,3 +197,56 @@ def test_a_reader_of_a_replaced_store_is_told_never_mixed(tmp_path: Path) -> Non
     with pytest.raises(StoreError, match="was replaced while being read"):
         reader.episode(0, ["action"])
     assert _clean(tmp_path) == []
+
+
+def test_a_reader_removes_a_dead_writers_leftovers_never_a_live_ones(tmp_path: Path) -> None:
+    """`Store` sweeps its folder: a dead writer's lock (free) and partials go, its neighbours'
+    too; a live writer's (lock held) stay, and so does a lock file that is not one of ours."""
+    out, other = tmp_path / "x.zarr", tmp_path / "y.zarr"
+    _store(out)
+    for name in (".x.zarr.partial-deadbeef", ".y.zarr.partial-0badf00d"):
+        (tmp_path / name).mkdir()
+    lock_path(out).write_text('{"pid": 999999, "host": "lab-3", "since": "x", "command": "s2"}')
+    lock_path(other).write_text("")  # killed before it wrote its note
+    (tmp_path / ".notes.lock").write_text("another tool's lock file")
+    with claim_output(tmp_path / "z.zarr") as live:
+        live.tmp.mkdir()
+        Store(out)
+        assert _clean(tmp_path) == sorted([".notes.lock", live.tmp.name, ".z.zarr.lock"])
+    assert _clean(tmp_path) == [".notes.lock"]
+
+
+def test_leftover_names_are_ignored_by_git_once(tmp_path: Path) -> None:
+    import subprocess
+
+    from pipeline.store.outputs import LEFTOVER_PATTERNS
+
+    repo = tmp_path / "repo"
+    (repo / "data").mkdir(parents=True)
+    subprocess.run(["git", "init", "-q", str(repo)], check=True)
+    (repo / "data" / ".gitignore").write_text("/other.zarr")  # DVC's line, no newline
+    for _ in range(2):
+        _store(repo / "data" / "x.zarr", force=True)
+    lines = (repo / "data" / ".gitignore").read_text().splitlines()
+    assert lines[0] == "/other.zarr" and lines[2:] == list(LEFTOVER_PATTERNS)  # once
+    # Covered already (a parent's rules): nothing written; outside a work tree neither.
+    (repo / ".gitignore").write_text("\n".join(LEFTOVER_PATTERNS) + "\n")
+    (repo / "more").mkdir()
+    _store(repo / "more" / "y.zarr")
+    _store(tmp_path / "z.zarr")
+    assert not (repo / "more" / ".gitignore").exists() and not (tmp_path / ".gitignore").exists()
+
+
+def test_writing_errors_name_the_output_not_the_partial(tmp_path: Path) -> None:
+    import errno as errnos
+
+    from pipeline.store.outputs import writing_failed
+
+    out, tmp = tmp_path / "x.zarr", tmp_path / ".x.zarr.partial-1234abcd"
+    inner = tmp / "data" / "zarr.0123456789abcdef0123456789abcdef.partial"
+    exc = OSError(errnos.ENOSPC, "No space left on device", str(inner))
+    assert str(writing_failed(out, exc, tmp)) == (
+        f"{out}: writing data/zarr.json failed: no space left on the device; free some space "
+        "and run again"
+    )
+    assert "partial" not in str(writing_failed(out, OSError(errnos.EDQUOT, "q", str(tmp)), tmp))
