@@ -47,6 +47,7 @@ _ERRNO_ADVICE = {
     "EXDEV": "cannot move across file systems",
     "ENXIO": "no such device",
     "ETXTBSY": "the file is busy",
+    "EFBIG": "file too large for the file size limit (ulimit -f) or the file system",
 }
 
 
@@ -60,3 +61,26 @@ def os_error_message(exc: OSError, path: object = None) -> str:
     if exc.filename2 is not None:
         where = f"{exc.filename} -> {exc.filename2}"
     return f"{where}: {what}" if where is not None else what
+
+
+def write_failure(exc: BaseException) -> str | None:
+    """What a failed write says, in words: an OSError as `os_error_message` puts it (without
+    the file, which the caller names), HDF5's errno (h5py raises its error stack as an OSError
+    or RuntimeError), or SQLite's own (a ROS2 bag's database); None when `exc` is none of
+    these."""
+    import re
+    import sqlite3
+
+    hdf5 = re.search(r"errno = (\d+)", str(exc))  # HDF5's error stack, raised by h5py
+    if hdf5 and not (isinstance(exc, OSError) and exc.errno):
+        exc = OSError(int(hdf5[1]), str(exc))
+    if isinstance(exc, OSError):
+        text = os_error_message(exc, None)
+        if exc.filename is not None:  # the caller names the file as the user knows it
+            text = text.split(": ", 1)[-1]
+        return text[:300]
+    if isinstance(exc, sqlite3.Error):
+        if getattr(exc, "sqlite_errorname", "") == "SQLITE_FULL":
+            return _ERRNO_ADVICE["ENOSPC"]
+        return f"the database refused it ({str(exc).strip()[:200] or type(exc).__name__})"
+    return None

@@ -6,8 +6,11 @@ and normalised: params.yaml's `variants.<name>.prompt` when params are parsed, `
 the commands, a deployed policy's prompt; everything after it (the stages, the encoder, the
 ground-truth masks, the trainer's simulator) takes the parsed value. `text` is what Grounding
 DINO was trained on (lower case, classes separated by `. `, ending in `.`), and what the mask
-and dataset stores record. Its length is bounded by what the text encoder takes (a prompt of
-pages would otherwise fail deep inside the model).
+and dataset stores record. Its length is bounded here, cheaply and before any model is found
+(a prompt of pages is refused when params are read); the exact bound is the detector's own,
+in tokens, checked against the loaded model's config
+(`pipeline.features.models.grounded_sam2.check_prompt_tokens`), since a model that takes fewer
+tokens (the smoke models take 64) would fail deep inside, or drop the classes past its limit.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from typing import Any
 
 from pipeline.errors import ConfigError
 
-MAX_CHARS = 200  # of `text`: Grounding DINO's text encoder takes 256 tokens, about one a character
+MAX_CHARS = 200  # of `text`: the real Grounding DINO takes 256 tokens, about one a character
 
 
 def _quote(value: Any) -> str:

@@ -10,10 +10,14 @@ Run in the fuzz workers (they read damaged files, which could crash a C library)
   import that succeeds must be a function of what can be read, and refuse to import less
   than the bag declares).
 - `store_consistent`: every array read through `pipeline.store.Store` equals zarr's own read.
+- `ray_plan`: the actor plan `check_cluster` makes for a `ray` section on the cluster that
+  RAY_ADDRESS names, or its refusal; `ray_hold` / `ray_autoscaler`: the cluster made busy, or
+  given the node groups an autoscaler publishes, for the variants after it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import re
 from pathlib import Path
@@ -116,3 +120,71 @@ def rewrite_bag(src: str, fmt: str, dst: str) -> dict[str, Any]:
     for topic, msgtype, t, raw in messages:
         digest.update(f"{topic}\0{msgtype}\0{t}\0{len(raw)}\0".encode() + raw)
     return {"messages": len(messages), "sha256": digest.hexdigest()}
+
+
+def _ray_session() -> Any:
+    """This worker's Ray session on RAY_ADDRESS, started once and kept for the next job."""
+    import logging
+
+    import ray
+
+    if not ray.is_initialized():
+        ray.init(include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING)
+    return ray
+
+
+def ray_plan(section: dict[str, Any]) -> dict[str, Any]:
+    """`check_cluster` for the `ray` section given (validated as params.yaml's): the plan, or
+    the one-line message of the S2Error it raised."""
+    from pipeline.config import parse_params
+    from pipeline.errors import S2Error
+    from pipeline.execution.ray_executor import check_cluster
+
+    _ray_session()
+    try:
+        plan = check_cluster(parse_params({"ray": section}).ray)
+    except S2Error as exc:
+        return {"refused": str(exc)}
+    return {"actors": plan.actors, "waits": plan.waits, "note": plan.note}
+
+
+def ray_hold(cpus: float) -> dict[str, Any]:
+    """Hold `cpus` CPUs of the cluster with an idle detached actor (0: release them), so that
+    any worker may release what another one holds."""
+    ray = _ray_session()
+    name, namespace = "s2-test-holder", "s2-tests"
+    with contextlib.suppress(ValueError):  # ValueError: none held
+        ray.kill(ray.get_actor(name, namespace=namespace))
+    if cpus:
+
+        @ray.remote(num_cpus=cpus)
+        class Holder:
+            def ready(self) -> bool:
+                return True
+
+        options = {"name": name, "namespace": namespace, "lifetime": "detached"}
+        holder = Holder.options(**options).remote()  # type: ignore[attr-defined]
+        ray.get(holder.ready.remote(), timeout=60)
+    return {"free": dict(ray.available_resources())}
+
+
+def ray_autoscaler(groups: list[dict[str, Any]] | None) -> dict[str, Any]:
+    """Publish `groups` ({name, resources, min_count, max_count}) as the cluster's node groups,
+    where an autoscaler (v2, KubeRay's) publishes them in the GCS; None removes them."""
+    import ray._raylet as raylet
+    from ray.core.generated import autoscaler_pb2
+    from ray.experimental.internal_kv import _internal_kv_del, _internal_kv_put
+
+    _ray_session()
+    key, namespace = raylet.GCS_AUTOSCALER_CLUSTER_CONFIG_KEY, raylet.GCS_AUTOSCALER_STATE_NAMESPACE
+    if groups is None:
+        _internal_kv_del(key, namespace=namespace)
+        return {"published": False}
+    config = autoscaler_pb2.ClusterConfig()
+    for g in groups:
+        group = config.node_group_configs.add()
+        group.name, group.min_count, group.max_count = g["name"], g["min_count"], g["max_count"]
+        for name, value in g["resources"].items():
+            group.resources[name] = int(value)
+    _internal_kv_put(key, config.SerializeToString(), overwrite=True, namespace=namespace)
+    return {"published": True}

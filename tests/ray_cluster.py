@@ -1,5 +1,10 @@
 """Real Ray clusters on this machine for tests: `ray start` on 127.0.0.1, torn down by pid.
 
+On Linux Ray replaces `--node-ip-address=127.0.0.1` with the machine's address and its servers
+listen on every interface. `local_only=True` makes a single-node cluster listen on 127.0.0.1
+alone (Ray's single-machine mode, RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0); a driver then needs the
+same setting to find the node (`driver_env`), and no second node can join.
+
 `ray stop` would stop every Ray on the machine (a teammate's too), so a cluster here is
 stopped by terminating exactly the processes it started: those whose command line names its
 private temporary folder, which every Ray daemon of a node carries.
@@ -26,10 +31,21 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+LOCAL_ONLY = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+
+
 class RayCluster:
     """A head node (and optionally more nodes) on 127.0.0.1; `address` for RAY_ADDRESS."""
 
-    def __init__(self, head_cpus: int = 2) -> None:
+    def __init__(
+        self,
+        head_cpus: int = 2,
+        head_gpus: float | None = None,
+        memory: int | None = None,
+        local_only: bool = False,
+    ) -> None:
+        """`head_gpus` None: as Ray detects them; `memory` (bytes) None: as Ray detects it."""
+        self.local_only = local_only
         # Short: Ray's unix sockets live under it and socket paths are limited to 107 bytes.
         self.temp = Path(tempfile.mkdtemp(prefix="s2ray", dir="/tmp"))
         self.port = free_port()
@@ -39,14 +55,22 @@ class RayCluster:
             f"--port={self.port}",
             "--node-ip-address=127.0.0.1",
             f"--num-cpus={head_cpus}",
+            *([f"--num-gpus={head_gpus:g}"] if head_gpus is not None else []),
+            *([f"--memory={memory}"] if memory is not None else []),
             "--include-dashboard=false",
             "--disable-usage-stats",
             f"--temp-dir={self.temp}",
         )
 
+    def driver_env(self) -> dict[str, str]:
+        """What a driver (an `s2` command, a stage) needs in its environment to use this cluster."""
+        return {"RAY_ADDRESS": self.address, **(LOCAL_ONLY if self.local_only else {})}
+
     def _start(self, *args: str) -> None:
         ray = Path(sys.executable).parent / "ray"
-        env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0")
+        env = dict(
+            os.environ, RAY_USAGE_STATS_ENABLED="0", **(LOCAL_ONLY if self.local_only else {})
+        )
         env.pop("RAY_ADDRESS", None)
         res = subprocess.run(
             [str(ray), "start", *args], capture_output=True, text=True, env=env, timeout=120
@@ -55,16 +79,21 @@ class RayCluster:
             self.stop()
             raise RuntimeError(f"ray start {' '.join(args)} failed:\n{res.stdout}\n{res.stderr}")
 
-    def add_node(self, cpus: int = 1) -> None:
-        """A second raylet joining the head: a two-node cluster on one machine."""
+    def add_node(self, cpus: int = 1, gpus: float | None = None) -> None:
+        """One more raylet joining the head: a cluster of several nodes on one machine. `gpus`
+        are logical (Ray schedules on the number given; no device needs to be there)."""
+        if self.local_only:
+            raise ValueError("a local_only cluster is a single node (Ray refuses a second one)")
+        before = self.nodes()
         self._start(
             f"--address={self.address}",
             "--node-ip-address=127.0.0.1",
             f"--num-cpus={cpus}",
+            *([f"--num-gpus={gpus:g}"] if gpus is not None else []),
             "--disable-usage-stats",
         )
         deadline = time.time() + 60
-        while time.time() < deadline and self.nodes() < 2:
+        while time.time() < deadline and self.nodes() <= before:
             time.sleep(0.5)
 
     def nodes(self) -> int:

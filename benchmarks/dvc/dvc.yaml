@@ -25,6 +25,7 @@ stages:
         - ../../pipeline/execution/__init__.py
         - ../../pipeline/execution/executors.py
         - ../../pipeline/execution/ray_executor.py
+        - ../../pipeline/execution/resources.py
         - ../../pipeline/execution/threads.py
         - ../../pipeline/execution/work.py
         - ../../pipeline/features/__init__.py

@@ -79,10 +79,10 @@ def _add_sample_hdf5(groups: Groups) -> None:
     p = groups["sample"].add_parser(
         "hdf5",
         help="write a small synthetic RoboCasa-layout HDF5 file (bowl-to-bowl scooping)",
-        description="Write a synthetic RoboCasa-layout file: three 128x128 cameras, each with "
-        "the ground-truth depth and class segmentation robosuite renders on request, 12-D "
-        "actions, a language instruction per demo, a scripted spoon scooping granules from the "
-        "full bowl into the empty one. The instances differ only in appearance (granules, "
+        description="Write a synthetic RoboCasa-layout file: three 128x128 cameras (--size), "
+        "each with the ground-truth depth and class segmentation robosuite renders on request, "
+        "12-D actions, a language instruction per demo, a scripted spoon scooping granules from "
+        "the full bowl into the empty one. The instances differ only in appearance (granules, "
         "bowls, table): the same seed gives the same motion. For demos, tests and the "
         "category-transfer benchmark.",
     )
@@ -101,6 +101,9 @@ def _add_sample_hdf5(groups: Groups) -> None:
         type=int,
         default=None,
         help="steps per demo (default: the scripted expert's whole episode, 45 to 70 steps)",
+    )
+    p.add_argument(
+        "--size", type=int, default=128, help="the cameras' side in pixels (default 128)"
     )
     p.add_argument("--compress", action="store_true", help="gzip the obs datasets")
     p.add_argument(
@@ -141,6 +144,7 @@ def _cmd_sample_hdf5(args: argparse.Namespace) -> int:
         demos=args.demos,
         seed=args.seed,
         frames=args.frames,
+        size=args.size,
         compress=args.compress,
         force=args.force,
     )

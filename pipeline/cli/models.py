@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -217,7 +216,7 @@ def check_picture_path(out: Path, source: Path) -> None:
 
 
 def _cmd_features(args: argparse.Namespace) -> int:
-    from pipeline.features.encoder import SMOKE_WARNING, SpatialSemanticEncoder
+    from pipeline.features.encoder import SpatialSemanticEncoder
 
     _quiet_transformers()
     params = _params(args.params)
@@ -240,9 +239,7 @@ def _cmd_features(args: argparse.Namespace) -> int:
             raise ConfigError("--frames and --camera apply to a store, not to an image file")
         frames, names = read_image(args.input)[None], [args.input.name]
     encoder = SpatialSemanticEncoder(_models(args, params), segment, depth)
-    smoke = encoder.smoke()
-    if smoke:
-        print(SMOKE_WARNING, file=sys.stderr)
+    smoke = encoder.smoke()  # which says so, once, as a warning
     try:
         result = encoder.masks(frames, args.prompt)
         z_d = encoder.depth(frames)

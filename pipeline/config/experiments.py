@@ -50,7 +50,12 @@ class ExperimentConfig:
     batch_size: int = field(default=64, metadata={**TRAIN, "range": (1, 65536)})
     lr: float = field(default=1e-4, metadata={**TRAIN, "range": (0.0, 1.0)})
     warmup_steps: int = field(default=500, metadata={**TRAIN, "range": (0, None)})
-    down_dims: list[int] = field(default_factory=lambda: [256, 512, 1024], metadata=TRAIN)
+    # The widths bound the U-Net's and the ResNet's memory (weights grow as width squared): a
+    # typo such as 1e9 would ask the allocator for petabytes.
+    down_dims: list[int] = field(
+        default_factory=lambda: [256, 512, 1024],
+        metadata={**TRAIN, "range": (1, 4096), "length": (0, 8)},
+    )
     kernel_size: int = field(default=5, metadata={**TRAIN, "range": (1, 31)})
     n_groups: int = field(default=8, metadata={**TRAIN, "range": (1, 1024)})
     step_embed_dim: int = field(default=128, metadata={**TRAIN, "range": (2, 4096)})
@@ -61,7 +66,10 @@ class ExperimentConfig:
     pool: Literal["keypoints", "avg"] = field(default="keypoints", metadata=TRAIN)
     # The image encoder's stages (two basic blocks each): ResNet-18 by default; fewer, narrower
     # stages keep a finer feature map on small images at a fraction of the cost.
-    resnet_widths: list[int] = field(default_factory=lambda: [64, 128, 256, 512], metadata=TRAIN)
+    resnet_widths: list[int] = field(
+        default_factory=lambda: [64, 128, 256, 512],
+        metadata={**TRAIN, "range": (16, 2048), "length": (0, 8)},
+    )
     inference_steps: int = field(default=16, metadata={**EVALUATE, "range": (1, 100)})
     eval_windows: int | None = field(default=256, metadata={**EVALUATE, "range": (1, None)})
     device: str = "auto"  # top level, where not what: no stage lists it (auto: CUDA if present)

@@ -209,9 +209,22 @@ def _build_experiment(value: Any, where: str) -> ExperimentConfig:
 
 
 def _check_range(f: dataclasses.Field[Any], value: Any, path: str) -> None:
-    """Bounds declared as field metadata `range: (low, high)`, either end None for open."""
+    """Bounds declared as field metadata `range: (low, high)`, either end None for open; for a
+    list, `range` bounds each value and `length: (low, high)` how many there are."""
     low, high = f.metadata.get("range", (None, None))
     if value is None:
+        return
+    if isinstance(value, list):
+        shortest, longest = f.metadata.get("length", (None, None))
+        if (shortest is not None and len(value) < shortest) or (
+            longest is not None and len(value) > longest
+        ):
+            span = f"at least {shortest}" if longest is None else f"{shortest} to {longest}"
+            raise ConfigError(f"{path} has {len(value)} values; it takes {span}")
+        numbers = [v for v in value if isinstance(v, int | float) and not isinstance(v, bool)]
+        if any((low is not None and v < low) or (high is not None and v > high) for v in numbers):
+            span = f"at least {low}" if high is None else f"between {low} and {high}"
+            raise ConfigError(f"{path} is {short(value)}; each value must be {span}")
         return
     if isinstance(value, float) and not math.isfinite(value):
         raise ConfigError(f"{path} is {value!r}; it must be a finite number")

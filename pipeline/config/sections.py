@@ -126,7 +126,7 @@ class DepthConfig:
     normalize: Literal["frame", "episode"] = "frame"
     low: float = field(default=0.02, metadata={"range": (0.0, 1.0)})
     high: float = field(default=0.98, metadata={"range": (0.0, 1.0)})
-    batch_size: int = field(default=8, metadata={"range": (1, None)})
+    batch_size: int = field(default=8, metadata={"range": (1, 1024)})  # frames a model call
     device: str = "auto"  # auto: CUDA when present, else CPU; or cpu, cuda, cuda:1, ...
 
 
@@ -150,9 +150,11 @@ class SegmentConfig:
     fuse: Literal["max"] = "max"
     fuse_mode: Literal["binary", "prob"] = "binary"
     per_class: bool = False
-    max_detections: int = field(default=16, metadata={"range": (1, None)})
-    detector_size: int | None = field(default=None, metadata={"range": (32, None)})
-    batch_size: int = field(default=8, metadata={"range": (1, None)})
+    # Bounded: each sizes what the models allocate (Grounding DINO has 900 queries; the real
+    # model's input edge is 800), so a typo cannot ask the allocator for terabytes.
+    max_detections: int = field(default=16, metadata={"range": (1, 1000)})
+    detector_size: int | None = field(default=None, metadata={"range": (32, 4096)})
+    batch_size: int = field(default=8, metadata={"range": (1, 1024)})
     device: str = "auto"  # auto: CUDA when present, else CPU; or cpu, cuda, cuda:1, ...
 
 
@@ -170,9 +172,13 @@ class RayConfig:
     """Where and how the models run (not what they compute, so no stage lists these keys).
 
     `address` null: a local Ray instance, unless RAY_ADDRESS names a running cluster. Each of
-    `actors` actors holds one copy of the model and reserves `cpus_per_actor` CPUs and
-    `num_gpus_per_actor` GPUs; Ray would then run torch on `cpus_per_actor` threads, so the
-    thread count is set explicitly: `threads_per_actor` (null: the node's cores / actors).
+    `actors` actors holds one copy of the model and reserves `cpus_per_actor` CPUs,
+    `num_gpus_per_actor` GPUs and `memory_gib_per_actor` GiB of Ray's memory resource (0: none),
+    all on one node; Ray would then run torch on `cpus_per_actor` threads, so the thread count
+    is set explicitly: `threads_per_actor` (null: the node's cores / actors). A request no node
+    can hold is refused before submitting; the actors must start (an autoscaler's new node
+    included, their model loaded) within `start_timeout_s` seconds
+    (`pipeline.execution.resources`).
     Episodes are cut into tasks of at most `frames_per_task` frames, which bounds memory.
     `enabled: false` runs the models in the stage's own process instead (no Ray start-up: small
     jobs, laptops, tests); the stores are the same bytes either way (same batches, same
@@ -181,11 +187,40 @@ class RayConfig:
 
     enabled: bool = True
     address: str | None = None
-    num_gpus_per_actor: float = field(default=0, metadata={"range": (0.0, None)})
+    num_gpus_per_actor: float = field(default=0, metadata={"range": (0.0, 1024.0)})
     actors: int = field(default=1, metadata={"range": (1, 1024)})
     cpus_per_actor: float = field(default=1.0, metadata={"range": (0.0, 1024.0)})
+    memory_gib_per_actor: float = field(default=0.0, metadata={"range": (0.0, 65536.0)})
     threads_per_actor: int | None = field(default=None, metadata={"range": (1, 1024)})
     frames_per_task: int = field(default=64, metadata={"range": (1, 100000)})
+    start_timeout_s: float = field(default=600.0, metadata={"range": (1.0, 86400.0)})
+
+
+@dataclass(frozen=True)
+class TinyModelsConfig:
+    """`s2 models tiny`'s options (not a params.yaml section). The tiny models' sizes are fixed
+    in `pipeline.features.models.tiny`; only the seed of their random weights is chosen."""
+
+    seed: int = field(default=0, metadata={"range": (0, 2**31 - 1)})
+
+
+@dataclass(frozen=True)
+class SampleHdf5Config:
+    """`s2 sample hdf5`'s options (not a params.yaml section), bounded like one: a typo must
+    not ask for a file of terabytes or a run of days. `size`: the cameras' side in pixels."""
+
+    demos: int = field(default=6, metadata={"range": (1, 1000)})
+    seed: int = field(default=0, metadata={"range": (0, 2**31 - 1)})
+    frames: int | None = field(default=None, metadata={"range": (1, 10000)})  # None: expert's
+    size: int = field(default=128, metadata={"range": (16, 1024)})
+
+
+@dataclass(frozen=True)
+class SampleBagsConfig:
+    """`s2 sample bags`'s options (not a params.yaml section), bounded as `SampleHdf5Config`."""
+
+    episodes: int = field(default=6, metadata={"range": (1, 1000)})
+    seed: int = field(default=0, metadata={"range": (0, 2**31 - 1)})
 
 
 @dataclass(frozen=True)

@@ -9,6 +9,11 @@ frames from the store; two calls run in it at once, so reading the next item ove
 inference on this one (`pipeline.stages.tasks` serialises the model). Ray would run
 torch on `num_cpus` threads in an actor; the thread count is set explicitly instead.
 
+Before anything is submitted, what one actor asks for is compared with the nodes Ray reports
+and refused with the figures when no node can hold it (`resources.plan_actors`: Ray would queue
+it for ever); the actors then have `ray.start_timeout_s` to start (Ray Data's
+`wait_for_min_actors_s`), an autoscaler's new node included.
+
 A worker that dies (a node lost, an out-of-memory kill) is restarted and its item retried:
 Ray Data's actor pools do both by default. Tests inject such a death with S2_FAULT_KILL_ITEM=K
 and S2_FAULT_DIR=D: the actor that takes item K first exits hard, once (a marker in D).
@@ -16,7 +21,9 @@ and S2_FAULT_DIR=D: the actor that takes item K first exits hard, once (a marker
 
 from __future__ import annotations
 
+import json
 import logging
+import math
 import os
 import re
 from collections.abc import Iterator, Sequence
@@ -29,6 +36,15 @@ import numpy as np
 from pipeline import errors
 from pipeline.config import RayConfig
 from pipeline.errors import S2Error
+from pipeline.execution.resources import (
+    Autoscaler,
+    NodeType,
+    Plan,
+    RayError,
+    Request,
+    plan_actors,
+    start_timeout,
+)
 from pipeline.execution.threads import model_threads
 from pipeline.execution.work import Result, Task, WorkItem
 
@@ -36,10 +52,7 @@ log = logging.getLogger(__name__)
 
 FAULT_ITEM, FAULT_DIR = "S2_FAULT_KILL_ITEM", "S2_FAULT_DIR"
 _QUIET = {"TRANSFORMERS_VERBOSITY": "error", "TOKENIZERS_PARALLELISM": "false"}
-
-
-class RayError(S2Error):
-    """Ray could not start, reach its cluster, or run the task."""
+__all__ = ["RayError", "RayExecutor", "check_cluster"]
 
 
 def _maybe_fail(index: int) -> None:
@@ -81,12 +94,29 @@ class RayExecutor:
     def __init__(self, cfg: RayConfig) -> None:
         self.cfg = cfg
         self.started = False
+        self.plan: Plan | None = None
 
     def __enter__(self) -> RayExecutor:
         import ray
 
-        if ray.is_initialized():  # e.g. a caller's session: theirs to shut down
-            return self
+        if not ray.is_initialized():  # else e.g. a caller's session: theirs to shut down
+            self._init()
+        try:
+            self.plan = self._plan()
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    def _plan(self) -> Plan:
+        plan = check_cluster(self.cfg)
+        if plan.note:  # said before the stage draws its progress bar
+            log.warning("%s", plan.note)
+        return plan
+
+    def _init(self) -> None:
+        import ray
+
         env = dict(_QUIET)
         env.update({k: os.environ[k] for k in (FAULT_ITEM, FAULT_DIR) if k in os.environ})
         try:
@@ -105,7 +135,6 @@ class RayExecutor:
                 "params.yaml and RAY_ADDRESS, or that `ray status` answers"
             ) from None
         self.started = True
-        return self
 
     def __exit__(
         self,
@@ -135,24 +164,25 @@ class RayExecutor:
         ctx = DataContext.get_current()
         ctx.execution_options.preserve_order = True
         ctx.enable_progress_bars = False  # the stage draws its own, in frames
+        # Every actor must start within the bound (Ray Data's default waits for ever). Set
+        # before the dataset is made: a dataset keeps the context it was made under.
+        ctx.wait_for_min_actors_s = max(1, math.ceil(self.cfg.start_timeout_s))
+        plan = self.plan or self._plan()
         rows = ray.data.from_items(
             [{"index": i} for i in range(len(items))], override_num_blocks=len(items)
         )
-        extra: dict[str, Any] = {}
-        if self.cfg.num_gpus_per_actor:
-            extra["num_gpus"] = self.cfg.num_gpus_per_actor
+        remote: dict[str, Any] = dict(Request.of(self.cfg).ray_args())
         ds = rows.map_batches(
             _Actor,
             fn_constructor_args=(task, list(items), self.threads()),
             batch_size=1,
             batch_format="numpy",
             compute=ActorPoolStrategy(
-                size=self.cfg.actors,
+                size=plan.actors,
                 max_concurrent_calls_per_actor=2,
                 enable_true_multi_threading=True,
             ),
-            num_cpus=self.cfg.cpus_per_actor,
-            **extra,
+            **remote,
         )
         expected = 0
         try:
@@ -165,7 +195,75 @@ class RayExecutor:
         except S2Error:
             raise
         except Exception as exc:  # RayTaskError, ActorDiedError, ... around the real cause
+            if _timed_out(exc):
+                raise start_timeout(self.cfg, plan, _free()) from None
             raise _user_error(exc) from None
+
+
+def check_cluster(cfg: RayConfig) -> Plan:
+    """The actor pool to start on the cluster Ray is connected to (`ray.init` done); a
+    RayError with the figures when no node can hold one actor and no autoscaler can add one."""
+    import ray
+
+    try:
+        nodes = [dict(n["Resources"]) for n in ray.nodes() if n.get("Alive")]
+    except Exception as exc:  # a client connection that cannot list nodes: the bound remains
+        log.debug("Ray: cannot list the nodes (%s); the start bound alone applies", exc)
+        return Plan(cfg.actors, waits=False, note=None)
+    return plan_actors(cfg, nodes, _autoscaler())
+
+
+def _autoscaler() -> Autoscaler | None:
+    """The cluster's autoscaler as Ray exposes it: the node groups an autoscaler (v2, KubeRay)
+    publishes in the GCS, or the report a v1 autoscaler adds to the monitor's status."""
+    try:
+        from ray._private.state import state
+
+        config = state.get_cluster_config()
+    except Exception:
+        config = None
+    if config is not None:
+        groups = [g for g in config.node_group_configs if g.resources and g.max_count != 0]
+        if any(g.max_count == -1 or g.max_count > g.min_count for g in groups):
+            types = (NodeType(g.name, dict(g.resources), g.max_count) for g in groups)
+            return Autoscaler(tuple(types))
+    try:
+        from ray._private import ray_constants
+        from ray.experimental.internal_kv import _internal_kv_get
+
+        raw = _internal_kv_get(ray_constants.DEBUG_AUTOSCALING_STATUS)
+        report = json.loads(raw).get("autoscaler_report") if raw else None
+    except Exception:
+        report = None
+    # A cluster started by hand has a read-only one too, which names each node's type after the
+    # node ("node_<id>") and never adds a node.
+    mapping = (report or {}).get("node_type_mapping") or {}
+    if any(kind != f"node_{node}" for node, kind in mapping.items()):
+        return Autoscaler(None)
+    return None
+
+
+def _free() -> dict[str, float]:
+    import ray
+
+    try:
+        return dict(ray.available_resources())
+    except Exception:
+        return {}
+
+
+def _timed_out(exc: BaseException) -> bool:
+    """Ray Data's own error when the actors did not start within `wait_for_min_actors_s`."""
+    from ray.exceptions import GetTimeoutError
+
+    seen: BaseException | None = exc
+    for _ in range(32):  # a chain, not a loop
+        if seen is None:
+            break
+        if isinstance(seen, GetTimeoutError) or "Timed out while starting actors" in str(seen):
+            return True
+        seen = seen.__cause__ or seen.__context__
+    return False
 
 
 def _user_error(exc: BaseException) -> S2Error:

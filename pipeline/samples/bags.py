@@ -11,7 +11,9 @@ other step and a command holds until the next step, as a teleoperation loop does
 from __future__ import annotations
 
 import json
+import sqlite3
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +25,8 @@ from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
-from pipeline.errors import StoreError
+from pipeline.config import SampleBagsConfig, flag, parse_section
+from pipeline.errors import StoreError, write_failure
 from pipeline.samples.scene import FPS, scoop_episode
 from pipeline.store.outputs import claim_output
 
@@ -71,11 +74,13 @@ def write_sample_bags(
     """Write `episodes` scooping episodes of `instance` as bags in `out_dir`; return their paths.
 
     The folder is written whole into a partial sibling and renamed into place, with a note
-    (`MARKER`) listing what it holds: `--force` replaces only such a folder.
+    (`MARKER`) listing what it holds: `--force` replaces only such a folder. A write that fails
+    (a full disk) names the bag and leaves nothing. The numbers are bounded as
+    `SampleBagsConfig` says.
     """
     out_dir = Path(out_dir)
-    if episodes < 1:
-        raise StoreError(f"{out_dir}: --episodes must be at least 1")
+    given = {"episodes": episodes, "seed": seed}
+    parse_section(SampleBagsConfig, given, "s2 sample bags", label=flag)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     names = []
     with claim_output(
@@ -89,12 +94,25 @@ def write_sample_bags(
             steps = int(rng.integers(80, 101))
             start = (1_700_000_000 + 1000 * (seed % 1000) + 100 * i) * _NS
             records = _records(instance, steps, seed * 1000 + i, start, jpeg, rng)
-            _write(claim.tmp / name, fmt, sorted(records, key=lambda r: (r[0], r[1])))
+            with _writing(out_dir / name, "the sample bag"):
+                _write(claim.tmp / name, fmt, sorted(records, key=lambda r: (r[0], r[1])))
             names.append(name)
         note = {"written_by": "s2 sample bags", "instance": instance, "seed": seed, "bags": names}
-        (claim.tmp / MARKER).write_text(json.dumps(note, indent=1) + "\n")
+        with _writing(out_dir / MARKER, "the folder's note"):
+            (claim.tmp / MARKER).write_text(json.dumps(note, indent=1) + "\n")
         claim.commit()
     return [out_dir / n for n in names]
+
+
+@contextmanager
+def _writing(path: Path, what: str) -> Iterator[None]:
+    """A write that fails (a full disk, a file size limit; rosbags' SQLite says "database or
+    disk is full") as one line naming `path`, where the user will look for it."""
+    try:
+        yield
+    except (OSError, sqlite3.Error) as exc:
+        why = write_failure(exc)
+        raise StoreError(f"{path}: cannot write {what}, so nothing was written: {why}") from None
 
 
 def is_sample_folder(path: Path) -> bool:

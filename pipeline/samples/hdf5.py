@@ -16,7 +16,8 @@ import h5py
 import numpy as np
 
 from pipeline import schema
-from pipeline.errors import SourceError
+from pipeline.config import SampleHdf5Config, flag, parse_section
+from pipeline.errors import SourceError, StoreError, write_failure
 from pipeline.samples import scene
 from pipeline.samples.instances import INSTANCES
 from pipeline.store.outputs import claim_output
@@ -46,38 +47,62 @@ def write_sample_hdf5(
     `<camera>_segmentation_class` (T, H, W, 1) int32 class ids, whose names are in
     `env_args["env_kwargs"]["segmentation_classes"]["class"]`. Demo i is the expert's episode
     `seed * 1000 + i`: its full length (`frames` None) or exactly `frames` steps.
-    Written to a temporary sibling and renamed, so an interrupted run leaves nothing behind.
+    Written to a temporary sibling and renamed, so an interrupted run or a full disk leaves
+    nothing behind. The numbers are bounded as `SampleHdf5Config` says (the options' names).
     """
     out = Path(out)
-    if demos < 1:
-        raise SourceError(f"{out}: --demos must be at least 1")
+    given = {"demos": demos, "seed": seed, "frames": frames, "size": size}
+    parse_section(SampleHdf5Config, given, "s2 sample hdf5", label=flag)
     if instance not in INSTANCES:
         raise SourceError(f"{out}: unknown instance {instance!r} (known: {', '.join(INSTANCES)})")
     out.parent.mkdir(parents=True, exist_ok=True)
     opts: dict[str, Any] = {"compression": "gzip", "compression_opts": 4} if compress else {}
-    inst = INSTANCES[instance]
     with claim_output(out, force=force, owned=is_sample_hdf5, what="sample file") as claim:
-        with h5py.File(claim.tmp, "w") as f:
-            f.attrs["synthetic"] = True
-            f.attrs["description"] = f"{DESCRIPTION} {instance} scooping sample (not real data)"
-            data = f.create_group("data")
-            data.attrs["env_args"] = json.dumps(env_args(instance, cameras, size, ground_truth))
-            names = []
-            total = 0
-            for i in range(demos):
-                steps = list(scene.scoop_episode(instance, frames, seed * 1000 + i, size, cameras))
-                names.append(f"demo_{i + 1}")
-                demo = data.create_group(names[-1])
-                demo.attrs["num_samples"] = len(steps)
-                demo.attrs["ep_meta"] = json.dumps({"lang": inst.instruction, "instance": instance})
-                _write_demo(demo, steps, _observations(steps, cameras, ground_truth), opts)
-                total += len(steps)
-            data.attrs["total"] = total
-            n_valid = max(1, demos // 5) if demos > 1 else 0
-            f.create_dataset("mask/train", data=np.array(names[: demos - n_valid], dtype="S"))
-            f.create_dataset("mask/valid", data=np.array(names[demos - n_valid :], dtype="S"))
+        try:
+            _write_file(claim.tmp, instance, demos, seed, frames, cameras, size, ground_truth, opts)
+        # h5py raises OSError for a failed write (a full disk, a file size limit) and
+        # RuntimeError when it then closes the file.
+        except (OSError, RuntimeError) as exc:
+            why = write_failure(exc) or str(exc)[:300]
+            raise StoreError(
+                f"{out}: cannot write the sample file, so nothing was written: {why}"
+            ) from None
         claim.commit()
     return out
+
+
+def _write_file(
+    path: Path,
+    instance: str,
+    demos: int,
+    seed: int,
+    frames: int | None,
+    cameras: Sequence[str],
+    size: int,
+    ground_truth: bool,
+    opts: dict[str, Any],
+) -> None:
+    """The sample file's content, written at `path`."""
+    inst = INSTANCES[instance]
+    with h5py.File(path, "w") as f:
+        f.attrs["synthetic"] = True
+        f.attrs["description"] = f"{DESCRIPTION} {instance} scooping sample (not real data)"
+        data = f.create_group("data")
+        data.attrs["env_args"] = json.dumps(env_args(instance, cameras, size, ground_truth))
+        names = []
+        total = 0
+        for i in range(demos):
+            steps = list(scene.scoop_episode(instance, frames, seed * 1000 + i, size, cameras))
+            names.append(f"demo_{i + 1}")
+            demo = data.create_group(names[-1])
+            demo.attrs["num_samples"] = len(steps)
+            demo.attrs["ep_meta"] = json.dumps({"lang": inst.instruction, "instance": instance})
+            _write_demo(demo, steps, _observations(steps, cameras, ground_truth), opts)
+            total += len(steps)
+        data.attrs["total"] = total
+        n_valid = max(1, demos // 5) if demos > 1 else 0
+        f.create_dataset("mask/train", data=np.array(names[: demos - n_valid], dtype="S"))
+        f.create_dataset("mask/valid", data=np.array(names[demos - n_valid :], dtype="S"))
 
 
 def _write_demo(

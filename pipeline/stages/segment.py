@@ -15,6 +15,7 @@ from pipeline import config, schema
 from pipeline.config import SegmentStage, to_dict
 from pipeline.execution import Executor, Result, executor_for
 from pipeline.features.encoder import SpatialSemanticEncoder
+from pipeline.features.models.grounded_sam2 import check_detector_prompt
 from pipeline.features.models.loading import absolute
 from pipeline.prompt import Prompt
 from pipeline.stages import ground_truth
@@ -64,6 +65,7 @@ def build_masks(
     cameras = select_cameras(store, cfg.cameras, f"variants.{cfg.variant}.cameras")
     encoder = SpatialSemanticEncoder(cfg.models, cfg.segment, None)
     models = encoder.provenance(("detector", "segmenter"))["models"]
+    check_detector_prompt(encoder.resolved("detector"), parsed)  # before any worker starts
     task = SegmentTask(
         str(imported.resolve()), tuple(cameras), absolute(cfg.models), cfg.segment, parsed
     )

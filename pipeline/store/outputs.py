@@ -235,7 +235,10 @@ class OutputLock:
             return
         with contextlib.suppress(OSError):
             os.unlink(self.path)  # while still locked, so no one locks a file about to go
-        self.file.close()
+        # A note that could not be written (a full disk) is still buffered: closing flushes it
+        # and fails again, which must not replace the error that names the output.
+        with contextlib.suppress(OSError):
+            self.file.close()
         self.file = None
 
 

@@ -82,7 +82,7 @@ def test_kinds_select_their_section() -> None:
             "experiments.e.eval.eval_on names 'w'",
         ),
         ([1, 2], "must be a mapping"),
-        ({"depth": {"batch_size": 0}}, "depth.batch_size is 0; it must be at least 1"),
+        ({"depth": {"batch_size": 0}}, "depth.batch_size is 0; it must be between 1 and 1024"),
         ({"segment": {"box_threshold": 1.5}}, "segment.box_threshold is 1.5; it must be between"),
         ({"depth": {"low": 0.9, "high": 0.1}}, "depth.low (0.9) must be below depth.high (0.1)"),
         ({"ray": {"actors": 0}}, "ray.actors is 0; it must be between 1 and 1024"),

@@ -211,14 +211,19 @@ def test_cli_models_download_calls_the_hub(
 
 
 def test_cli_features_on_an_image(
-    tiny: Path, tmp_path: Path, frames: np.ndarray, capsys: pytest.CaptureFixture[str]
+    tiny: Path,
+    tmp_path: Path,
+    frames: np.ndarray,
+    capsys: pytest.CaptureFixture[str],
+    caplog: pytest.LogCaptureFixture,
 ) -> None:
     Image.fromarray(frames[0]).save(tmp_path / "f.png")
     out = tmp_path / "out.png"
     argv = ["features", str(tmp_path / "f.png"), "--prompt", PROMPT, "--out", str(out)]
     assert main([*argv, "--models-dir", str(tiny), "--box-threshold", "0.0"]) == 0
     captured = capsys.readouterr()
-    assert "SMOKE MODELS" in captured.err and "not meaningful" in captured.out
+    # Said once, as a warning (the log is stderr outside pytest).
+    assert caplog.text.count("SMOKE MODELS") == 1 and "not meaningful" in captured.out
     assert "detections" in captured.out
     with Image.open(out) as im:
         scale = -(-256 // 40)

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pipeline.errors import ModelError, SourceError
+from pipeline.errors import ConfigError, ModelError, SourceError
 from pipeline.features.models.loading import FETCH_HINT, ResolvedModel, load, read_json
 from pipeline.prompt import Prompt
 
@@ -36,6 +36,44 @@ def frame_size_errors(role: str, frames: np.ndarray) -> Iterator[None]:
             f"frames of {h}x{w} pixels cannot be prepared for the {role} model "
             f"({str(exc).splitlines()[0][:120]}); use frames of a less extreme size"
         ) from exc
+
+
+def text_limit(config: Any, tokenizer: Any) -> int:
+    """The most tokens Grounding DINO takes for a prompt, from the model's own config: its
+    `max_text_len` (the query-to-token logits are that wide), its text encoder's position
+    embeddings and the tokenizer's `model_max_length`, whichever is least. The real model takes
+    256; the smoke models 64."""
+    limits = [
+        getattr(config, "max_text_len", None),
+        getattr(getattr(config, "text_config", None), "max_position_embeddings", None),
+        getattr(tokenizer, "model_max_length", None),
+    ]
+    return min(int(n) for n in limits if isinstance(n, int) and 0 < n < 10**9)
+
+
+def check_prompt_tokens(tokenizer: Any, limit: int, prompt: Prompt, model: str) -> None:
+    """Refuse a prompt whose tokens (special tokens included) the text encoder cannot take:
+    the model would fail on it, or drop the classes past its limit without a word."""
+    count = len(tokenizer(prompt.text)["input_ids"])
+    if count > limit:
+        raise ConfigError(
+            f"prompt {_short(prompt.text)} is {count} tokens for the detector's text encoder "
+            f"({model}), which takes at most {limit}: name fewer or shorter classes"
+        )
+
+
+def check_detector_prompt(model: ResolvedModel, prompt: Prompt) -> None:
+    """`check_prompt_tokens` with the detector's config and tokenizer alone (no weights): what
+    a stage's driver checks before any worker loads the model."""
+    from transformers import AutoConfig, AutoTokenizer
+
+    config = load("config", model, AutoConfig.from_pretrained)
+    tokenizer = load("tokenizer", model, AutoTokenizer.from_pretrained)
+    check_prompt_tokens(tokenizer, text_limit(config, tokenizer), prompt, model.id)
+
+
+def _short(text: str) -> str:
+    return repr(text) if len(text) <= 60 else repr(text[:57] + "...")
 
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -122,6 +160,8 @@ class GroundingDino:
         self.processor = GroundingDinoProcessor(image_processor, tokenizer)
         self.model = load("weights", model, GroundingDinoForObjectDetection.from_pretrained)
         self.model.to(device).eval()
+        self.text_limit = text_limit(self.model.config, tokenizer)
+        self._fits: set[str] = set()  # prompts checked against the limit
 
     def class_spans(self, input_ids: list[int], n_classes: int) -> list[list[int]]:
         """Token positions of each prompt class (between the `.` separators)."""
@@ -150,6 +190,9 @@ class GroundingDino:
         from transformers.image_transforms import center_to_corners_format
 
         n, h, w = frames.shape[:3]
+        if prompt.text not in self._fits:
+            check_prompt_tokens(self.processor.tokenizer, self.text_limit, prompt, self.info.id)
+            self._fits.add(prompt.text)
         with frame_size_errors("detector", frames):
             enc = self.processor(
                 images=list(frames),

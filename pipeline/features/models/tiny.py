@@ -16,6 +16,7 @@ from typing import Any
 
 import torch
 
+from pipeline.config import TinyModelsConfig, flag, parse_section
 from pipeline.errors import ModelError
 from pipeline.features.models.grounded_sam2 import IMAGENET_MEAN, IMAGENET_STD
 from pipeline.features.models.loading import ROLES, SMOKE_MARKER, Role
@@ -242,7 +243,9 @@ WRITERS = {"detector": write_detector, "segmenter": write_segmenter, "depth": wr
 
 
 def write_tiny_models(out: str | Path, *, seed: int = 0, force: bool = False) -> dict[Role, Path]:
-    """Write `out/detector`, `out/segmenter`, `out/depth`; seconds on a CPU, a few MB."""
+    """Write `out/detector`, `out/segmenter`, `out/depth`; seconds on a CPU, a few MB. `seed`
+    is bounded as `TinyModelsConfig` says."""
+    parse_section(TinyModelsConfig, {"seed": seed}, "s2 models tiny", label=flag)
     out = Path(out)
     paths: dict[Role, Path] = {}
     for role in ROLES:
