@@ -107,6 +107,7 @@ stages:
         - pipeline/execution/__init__.py
         - pipeline/execution/executors.py
         - pipeline/execution/ray_executor.py
+        - pipeline/execution/resources.py
         - pipeline/execution/threads.py
         - pipeline/execution/work.py
         - pipeline/features/__init__.py
@@ -166,6 +167,7 @@ stages:
         - pipeline/execution/__init__.py
         - pipeline/execution/executors.py
         - pipeline/execution/ray_executor.py
+        - pipeline/execution/resources.py
         - pipeline/execution/threads.py
         - pipeline/execution/work.py
         - pipeline/features/__init__.py
@@ -275,6 +277,7 @@ stages:
         - pipeline/execution/__init__.py
         - pipeline/execution/executors.py
         - pipeline/execution/ray_executor.py
+        - pipeline/execution/resources.py
         - pipeline/execution/threads.py
         - pipeline/execution/work.py
         - pipeline/features/__init__.py
@@ -346,6 +349,7 @@ stages:
         - pipeline/execution/__init__.py
         - pipeline/execution/executors.py
         - pipeline/execution/ray_executor.py
+        - pipeline/execution/resources.py
         - pipeline/execution/threads.py
         - pipeline/execution/work.py
         - pipeline/features/__init__.py

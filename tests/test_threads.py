@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 
 from pipeline.config import RayConfig
-from pipeline.execution.ray_executor import pool_size
+from pipeline.execution.resources import plan_actors
 from pipeline.execution.threads import ThreadGovernor, model_threads, torch_threads
 
 
@@ -18,22 +18,21 @@ def test_model_stages_run_one_thread_by_default_whatever_the_actor_count() -> No
 
 
 @pytest.mark.parametrize(
-    ("cfg", "resources", "items", "want"),
+    ("cfg", "nodes", "want"),
     [
-        (RayConfig(), {"CPU": 2.0}, 10, 2),  # one actor per CPU
-        (RayConfig(), {"CPU": 16.0}, 5, 5),  # never more than the work items
-        (RayConfig(cpus_per_actor=2), {"CPU": 7.0}, 10, 3),
-        (RayConfig(num_gpus_per_actor=1), {"CPU": 16.0, "GPU": 2.0}, 10, 2),
-        (RayConfig(num_gpus_per_actor=0.5, cpus_per_actor=0), {"GPU": 1.0}, 10, 2),
-        (RayConfig(), {}, 10, 1),  # nothing reported: one actor, which Ray then waits for
-        (RayConfig(actors=3), {"CPU": 1.0}, 10, 3),  # given: as given
-        (RayConfig(actors=3), {"CPU": 8.0}, 2, 2),
+        (RayConfig(), [{"CPU": 2.0}], 2),  # one actor per CPU
+        (RayConfig(), [{"CPU": 1.0}, {"CPU": 1.0}], 2),  # on every node
+        (RayConfig(cpus_per_actor=2), [{"CPU": 7.0}], 3),
+        (RayConfig(cpus_per_actor=2), [{"CPU": 3.0}, {"CPU": 3.0}], 2),  # one actor, one node
+        (RayConfig(num_gpus_per_actor=1), [{"CPU": 16.0, "GPU": 2.0}], 2),
+        (RayConfig(num_gpus_per_actor=0.5, cpus_per_actor=0), [{"GPU": 1.0}], 2),
+        (RayConfig(actors=3), [{"CPU": 8.0}], 3),  # given: as given
     ],
 )
 def test_the_pool_has_one_actor_per_cpu_unless_told(
-    cfg: RayConfig, resources: dict[str, float], items: int, want: int
+    cfg: RayConfig, nodes: list[dict[str, float]], want: int
 ) -> None:
-    assert pool_size(cfg, resources, items) == want
+    assert plan_actors(cfg, nodes, None).actors == want
 
 
 QUIET = {4: 0.20, 2: 0.17, 1: 0.28}
