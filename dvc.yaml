@@ -47,6 +47,7 @@ stages:
         - pipeline/stages/runner.py
         - pipeline/store/__init__.py
         - pipeline/store/codecs.py
+        - pipeline/store/digests.py
         - pipeline/store/identity.py
         - pipeline/store/manifest.py
         - pipeline/store/outputs.py
@@ -93,6 +94,7 @@ stages:
         - pipeline/prompt.py
         - pipeline/schema.py
         - pipeline/stages/__init__.py
+        - pipeline/stages/cache.py
         - pipeline/stages/common.py
         - pipeline/stages/depth.py
         - pipeline/stages/ground_truth.py
@@ -100,7 +102,9 @@ stages:
         - pipeline/stages/runner.py
         - pipeline/stages/tasks.py
         - pipeline/store/__init__.py
+        - pipeline/store/cache.py
         - pipeline/store/codecs.py
+        - pipeline/store/digests.py
         - pipeline/store/identity.py
         - pipeline/store/manifest.py
         - pipeline/store/outputs.py
@@ -150,6 +154,7 @@ stages:
         - pipeline/prompt.py
         - pipeline/schema.py
         - pipeline/stages/__init__.py
+        - pipeline/stages/cache.py
         - pipeline/stages/common.py
         - pipeline/stages/ground_truth.py
         - pipeline/stages/report.py
@@ -157,7 +162,9 @@ stages:
         - pipeline/stages/segment.py
         - pipeline/stages/tasks.py
         - pipeline/store/__init__.py
+        - pipeline/store/cache.py
         - pipeline/store/codecs.py
+        - pipeline/store/digests.py
         - pipeline/store/identity.py
         - pipeline/store/manifest.py
         - pipeline/store/outputs.py
@@ -204,6 +211,7 @@ stages:
         - pipeline/stages/runner.py
         - pipeline/store/__init__.py
         - pipeline/store/codecs.py
+        - pipeline/store/digests.py
         - pipeline/store/identity.py
         - pipeline/store/manifest.py
         - pipeline/store/outputs.py
@@ -249,6 +257,7 @@ stages:
         - pipeline/stages/runner.py
         - pipeline/store/__init__.py
         - pipeline/store/codecs.py
+        - pipeline/store/digests.py
         - pipeline/store/identity.py
         - pipeline/store/manifest.py
         - pipeline/store/outputs.py
@@ -317,6 +326,7 @@ stages:
         - pipeline/stages/runner.py
         - pipeline/store/__init__.py
         - pipeline/store/codecs.py
+        - pipeline/store/digests.py
         - pipeline/store/identity.py
         - pipeline/store/manifest.py
         - pipeline/store/outputs.py

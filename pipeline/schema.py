@@ -22,6 +22,10 @@ EPISODE_ENDS = "meta/episode_ends"  # int64, cumulative, exclusive
 EPISODE_NAME = "meta/episode_name"  # str: source demo or bag name
 EPISODE_INSTRUCTION = "meta/episode_instruction"  # str: language instruction, "" where none
 FILTER_PREFIX = "meta/filter/"  # meta/filter/<key>: int64 episode indices of a subset
+# meta/frames_sha256/<camera>: str (E,), imported stores: the sha256 of each episode's uint8
+# frames of that camera as a reader decodes them (losslessly stored cameras only), so a
+# per-episode result can be keyed by the frames it was computed from (pipeline.store.cache).
+FRAMES_DIGEST_PREFIX = "meta/frames_sha256/"
 
 STATS_PREFIX = "meta/stats/"  # meta/stats/<array>/<stat>: per-episode statistics (dataset)
 STATS = ("count", "sum", "sumsq", "min", "max")  # (E,) count, (E, D) the others; float64

@@ -65,6 +65,7 @@ stages:
         - ../../pipeline/sources/nonfinite.py
         - ../../pipeline/stages/__init__.py
         - ../../pipeline/stages/assemble.py
+        - ../../pipeline/stages/cache.py
         - ../../pipeline/stages/chain.py
         - ../../pipeline/stages/common.py
         - ../../pipeline/stages/depth.py
@@ -74,7 +75,9 @@ stages:
         - ../../pipeline/stages/segment.py
         - ../../pipeline/stages/tasks.py
         - ../../pipeline/store/__init__.py
+        - ../../pipeline/store/cache.py
         - ../../pipeline/store/codecs.py
+        - ../../pipeline/store/digests.py
         - ../../pipeline/store/identity.py
         - ../../pipeline/store/manifest.py
         - ../../pipeline/store/outputs.py

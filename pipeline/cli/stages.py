@@ -34,6 +34,12 @@ def _common(p: argparse.ArgumentParser, *, models: bool = True) -> None:
         p.add_argument(
             "--local", action="store_true", help="run the models in this process, not on Ray"
         )
+        p.add_argument(
+            "--no-cache",
+            action="store_true",
+            help="compute every episode, neither reading nor filling the feature cache "
+            "(as cache.enabled: false; the store is the same bytes either way)",
+        )
     p.add_argument(
         "--force",
         action="store_true",
@@ -181,6 +187,9 @@ def _params(args: argparse.Namespace) -> Params:
         params = dataclasses.replace(params, models=models)
     if getattr(args, "local", False):  # as `ray.enabled: false`: the stage's own thread rule
         params = dataclasses.replace(params, ray=dataclasses.replace(params.ray, enabled=False))
+    if getattr(args, "no_cache", False):
+        cache = dataclasses.replace(params.cache, enabled=False)
+        params = dataclasses.replace(params, cache=cache)
     return params
 
 
@@ -218,7 +227,7 @@ def _cmd_segment(args: argparse.Namespace) -> int:
     config.check_name(args.name, "variant")
     config.check_prompt(args.prompt, "--prompt")
     cfg = config.SegmentStage(
-        args.name, args.prompt, args.camera, segment, params.models, params.ray
+        args.name, args.prompt, args.camera, segment, params.models, params.ray, params.cache
     )
     report = build_masks(cfg, args.imported, args.out, force=args.force, progress=True)
     print(f"wrote {args.out} ({report.summary()})")

@@ -38,6 +38,7 @@ from pipeline.config.parse import (
 )
 from pipeline.config.sections import (
     BagSourceConfig,
+    CacheConfig,
     DepthConfig,
     FeatureMethod,
     Hdf5SourceConfig,
@@ -72,6 +73,7 @@ __all__ = [
     "TRAIN",
     "AssembleStage",
     "BagSourceConfig",
+    "CacheConfig",
     "ConfigError",
     "DepthConfig",
     "DepthStage",

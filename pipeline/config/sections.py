@@ -189,6 +189,22 @@ class RayConfig:
 
 
 @dataclass(frozen=True)
+class CacheConfig:
+    """The per-episode feature cache of the model stages (docs/DESIGN.md, "Feature cache").
+
+    Each episode's depth or masks are kept under a key of what determines them (its frames,
+    the stage's params, the weights, the thread count, the code), so a killed stage resumes
+    and a grown source computes only its new episodes; the stores DVC tracks are the same
+    bytes either way, so no stage lists these keys. `dir` null: $S2_CACHE_DIR/features, else
+    $XDG_CACHE_HOME (~/.cache)/s2-pipeline/features; a relative path is taken from the current
+    folder, as every path of params.yaml is (`data/cache` is git- and DVC-ignored).
+    """
+
+    enabled: bool = True
+    dir: str | None = None
+
+
+@dataclass(frozen=True)
 class Params:
     """The whole file: every section, each with its defaults when left out."""
 
@@ -198,4 +214,5 @@ class Params:
     segment: SegmentConfig = SegmentConfig()
     variants: dict[str, VariantConfig] = field(default_factory=dict)
     ray: RayConfig = RayConfig()
+    cache: CacheConfig = CacheConfig()
     experiments: dict[str, ExperimentConfig] = field(default_factory=dict)

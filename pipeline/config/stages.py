@@ -7,11 +7,12 @@ same keys. A name missing from its section (`segment@nope`) is one error listing
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from pipeline.config.experiments import ExperimentConfig
 from pipeline.config.parse import short
 from pipeline.config.sections import (
+    CacheConfig,
     DepthConfig,
     ModelsConfig,
     Params,
@@ -30,6 +31,7 @@ class DepthStage:
     depth: DepthConfig
     models: ModelsConfig
     ray: RayConfig
+    cache: CacheConfig = field(default_factory=CacheConfig)  # where results are kept: no DVC key
 
 
 @dataclass(frozen=True)
@@ -42,6 +44,7 @@ class SegmentStage:
     segment: SegmentConfig
     models: ModelsConfig
     ray: RayConfig
+    cache: CacheConfig = field(default_factory=CacheConfig)  # where results are kept: no DVC key
 
 
 @dataclass(frozen=True)
@@ -61,12 +64,14 @@ def _variant(params: Params, name: str, origin: str) -> VariantConfig:
 
 
 def depth_stage(params: Params) -> DepthStage:
-    return DepthStage(params.depth, params.models, params.ray)
+    return DepthStage(params.depth, params.models, params.ray, params.cache)
 
 
 def segment_stage(params: Params, variant: str, origin: str = "params.yaml") -> SegmentStage:
     v = _variant(params, variant, origin)
-    return SegmentStage(variant, v.prompt, v.cameras, params.segment, params.models, params.ray)
+    return SegmentStage(
+        variant, v.prompt, v.cameras, params.segment, params.models, params.ray, params.cache
+    )
 
 
 def assemble_stage(params: Params, variant: str, origin: str = "params.yaml") -> AssembleStage:

@@ -11,7 +11,7 @@ so no two writers ever touch a shard and memory follows one episode, not the dat
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -19,6 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from pipeline.store import Store, StoreWriter
+from pipeline.store.cache import Entry, Hit
 
 Result = dict[str, np.ndarray]
 
@@ -53,13 +54,16 @@ class Executor(Protocol):
     def map(self, task: Task, items: Sequence[WorkItem]) -> Iterator[Result]: ...
 
 
-def plan_items(store: Store, frames_per_task: int, batch: int) -> list[WorkItem]:
-    """Each episode as one item, or several of at most `frames_per_task` frames (rounded down
-    to whole batches of `batch`, one batch at least), each starting a whole number of batches
-    after its episode's first frame: the same batches whatever `frames_per_task` is."""
+def plan_items(
+    store: Store, frames_per_task: int, batch: int, episodes: Iterable[int] | None = None
+) -> list[WorkItem]:
+    """Each episode (of `episodes`, default all) as one item, or several of at most
+    `frames_per_task` frames (rounded down to whole batches of `batch`, one batch at least),
+    each starting a whole number of batches after its episode's first frame: the same batches
+    whatever `frames_per_task` is, and whichever episodes are left out."""
     step = max(batch, frames_per_task // batch * batch)
     items = []
-    for i in range(store.n_episodes):
+    for i in range(store.n_episodes) if episodes is None else sorted(episodes):
         sl = store.episode_slice(i)
         for start in range(sl.start, sl.stop, step):
             items.append(WorkItem(i, start, min(sl.stop, start + step)))
@@ -72,35 +76,68 @@ def run_tasks(
     items: Sequence[WorkItem],
     writer: StoreWriter,
     *,
+    cached: Mapping[int, Hit] | None = None,
+    keep: Callable[[int], Entry] | None = None,
     finish: Callable[[Result], Result] | None = None,
     observe: Callable[[Result], None] | None = None,
     desc: str,
     progress: bool,
 ) -> None:
-    """Write each item's results as they come, closing each episode after its last item.
+    """Write each episode in order: a `cached` one copied from its entry part by part, the
+    others from their items' results as they come, each closed after its last item.
 
-    `finish`, when given, needs a whole episode (per-episode depth normalisation): the episode's
-    results are then gathered, passed through it and written together. Without it, memory
-    follows one work item whatever the episode's length. `observe` sees every item's results
-    (e.g. to count frames without detection).
+    `keep(episode)`, when given, is where a computed episode's results are kept as they are
+    written (the feature cache), committed once the episode is whole, so a run killed later
+    has kept every episode written before. `finish`, when given, needs a whole episode
+    (per-episode depth normalisation): the episode's results are then gathered, passed
+    through it and written together. Without it, memory follows one work item whatever the
+    episode's length. `observe` sees every item's or cached part's results (e.g. to count
+    frames without detection).
     """
-    bar = tqdm(total=sum(i.frames for i in items), desc=desc, unit="frame", disable=not progress)
-    parts: list[Result] = []
+    cached = cached or {}
+    episodes = sorted({i.episode for i in items} | set(cached))
+    total = sum(i.frames for i in items) + sum(h.frames for h in cached.values())
+    bar = tqdm(total=total, desc=desc, unit="frame", disable=not progress)
+    results = zip(items, executor.map(task, items), strict=True)  # lazy, in item order
+    pending = next(results, None)
     try:
-        for k, (item, result) in enumerate(zip(items, executor.map(task, items), strict=True)):
-            last = k + 1 == len(items) or items[k + 1].episode != item.episode
-            if observe is not None:
-                observe(result)
-            if finish is None:
-                writer.write_rows(result)
-            else:
-                parts.append(result)
-            if last:
-                if finish is not None:
-                    episode = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
-                    writer.write_rows(finish(episode))
-                    parts = []
+        for episode in episodes:
+            if episode in cached:
+                for part in cached[episode].parts():
+                    if observe is not None:
+                        observe(part)
+                    writer.write_rows(part)
+                    bar.update(len(next(iter(part.values()))))
                 writer.end_episode()
-            bar.update(item.frames)
+                continue
+            entry = keep(episode) if keep is not None else None
+            try:
+                parts: list[Result] = []
+                while pending is not None and pending[0].episode == episode:
+                    item, result = pending
+                    if observe is not None:
+                        observe(result)
+                    if finish is None:
+                        writer.write_rows(result)
+                        if entry is not None:
+                            entry.add(result)
+                    else:
+                        parts.append(result)
+                    bar.update(item.frames)
+                    pending = next(results, None)
+                if finish is not None:
+                    whole = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+                    done = finish(whole)
+                    writer.write_rows(done)
+                    if entry is not None:
+                        entry.add(done)
+                writer.end_episode()
+                if entry is not None:
+                    entry.commit()
+            finally:
+                if entry is not None:
+                    entry.discard()  # a no-op once committed
+        if pending is not None:
+            raise RuntimeError(f"work item {pending[0]} is of no episode being written")
     finally:
         bar.close()

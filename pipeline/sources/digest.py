@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.errors import SourceError
+from pipeline.store.digests import user_cache_dir
 
 _HASH_CHILD = """
 import hashlib, os, signal, sys, threading, time
@@ -111,10 +112,7 @@ class DigestCache:
     MAX_ENTRIES = 20_000
 
     def __init__(self) -> None:
-        root = os.environ.get("S2_CACHE_DIR") or Path(
-            os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache", "s2-pipeline"
-        )
-        self.path = Path(root) / "file-sha256.json"
+        self.path = user_cache_dir() / "file-sha256.json"
         self.entries = self._load()
 
     def _load(self) -> dict[str, list[Any]]:

@@ -12,10 +12,11 @@ from pathlib import Path
 
 from pipeline import config, schema
 from pipeline.config import DepthStage, to_dict
-from pipeline.execution import Executor, executor_for
+from pipeline.execution import Executor
 from pipeline.features.encoder import SpatialSemanticEncoder
 from pipeline.features.models.loading import absolute
 from pipeline.stages import ground_truth
+from pipeline.stages.cache import StageKey, plan, stage_key
 from pipeline.stages.common import run_model_stage, select_cameras
 from pipeline.stages.report import StageReport
 from pipeline.stages.runner import Stage
@@ -49,20 +50,45 @@ def build_depth(
         models=models,
         cameras=cameras,
     )
-    with executor_for(cfg.ray, executor) as ex:
-        return run_model_stage(
-            stage=f"depth {imported.stem}",
-            kind="depth",
-            imported=store,
-            out=out,
-            task=task,
-            frames_per_task=cfg.ray.frames_per_task,
-            executor=ex,
-            attrs=attrs,
-            finish=finish_depth(cfg.depth),
-            force=force,
-            progress=progress,
-        )
+    return run_model_stage(
+        stage=f"depth {imported.stem}",
+        kind="depth",
+        imported=store,
+        out=out,
+        task=task,
+        ray=cfg.ray,
+        executor=executor,
+        attrs=attrs,
+        key=depth_key(cfg, encoder),
+        cameras=cameras,
+        finish=finish_depth(cfg.depth),
+        force=force,
+        progress=progress,
+    )
+
+
+def depth_key(cfg: DepthStage, encoder: SpatialSemanticEncoder) -> StageKey | None:
+    """What fixes a depth result besides its frames (`pipeline.stages.cache`)."""
+    return stage_key(
+        "depth",
+        {"depth": to_dict(cfg.depth)},
+        encoder,
+        ("depth",),
+        device=cfg.depth.device,
+        ray=cfg.ray,
+        cache=cfg.cache,
+    )
+
+
+def pending(cfg: DepthStage, imported: Path) -> tuple[int, int]:
+    """(episodes to compute, episodes) of depth@ on `imported` now: the feature cache's misses
+    (the status `s2 variant list` shows); every episode when the cache is off."""
+    store = Store(imported, "imported")
+    key = depth_key(cfg, SpatialSemanticEncoder(cfg.models, None, cfg.depth))
+    if cfg.depth.method == "ground_truth" or key is None:
+        return store.n_episodes, store.n_episodes
+    found = plan(key, store, select_cameras(store, None, "depth"), check=False)
+    return len(found.misses), store.n_episodes
 
 
 def _section(params: config.Params, source: str) -> DepthStage:

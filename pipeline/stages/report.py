@@ -25,8 +25,17 @@ class StageReport:
     frames: int = 0
     counts: dict[str, int] = field(default_factory=dict)  # e.g. "frames without detection"
     smoke: bool = False
+    cached: int | None = None  # episodes copied from the feature cache (None: not used)
+
+    @property
+    def computed(self) -> int:
+        """Episodes the models computed in this run."""
+        return self.episodes - (self.cached or 0)
 
     def summary(self) -> str:
         extra = "".join(f", {v} {k}" for k, v in self.counts.items())
         smoke = " (SMOKE MODELS: not meaningful)" if self.smoke else ""
-        return f"{self.episodes} episodes, {self.frames} frames{extra}{smoke}"
+        cache = ""
+        if self.cached is not None:
+            cache = f" ({self.computed} computed, {self.cached} from the feature cache)"
+        return f"{self.episodes} episodes, {self.frames} frames{cache}{extra}{smoke}"

@@ -13,11 +13,12 @@ from typing import Any
 
 from pipeline import config, schema
 from pipeline.config import SegmentStage, to_dict
-from pipeline.execution import Executor, Result, executor_for
+from pipeline.execution import Executor, Result
 from pipeline.features.encoder import SpatialSemanticEncoder
 from pipeline.features.models.loading import absolute
 from pipeline.prompt import Prompt
 from pipeline.stages import ground_truth
+from pipeline.stages.cache import StageKey, plan, stage_key
 from pipeline.stages.common import run_model_stage, select_cameras
 from pipeline.stages.report import StageReport
 from pipeline.stages.runner import Stage
@@ -75,23 +76,54 @@ def build_masks(
         for cam in cameras:
             empty[cam] += int((rows[schema.detection_keys(cam)["count"]] == 0).sum())
 
-    with executor_for(cfg.ray, executor) as ex:
-        report = run_model_stage(
-            stage=f"segment {cfg.variant}",
-            kind="mask",
-            imported=store,
-            out=out,
-            task=task,
-            frames_per_task=cfg.ray.frames_per_task,
-            executor=ex,
-            attrs=attrs,
-            observe=count,
-            force=force,
-            progress=progress,
-        )
+    report = run_model_stage(
+        stage=f"segment {cfg.variant}",
+        kind="mask",
+        imported=store,
+        out=out,
+        task=task,
+        ray=cfg.ray,
+        executor=executor,
+        attrs=attrs,
+        key=segment_key(cfg, encoder, parsed),
+        cameras=cameras,
+        observe=count,
+        force=force,
+        progress=progress,
+    )
     for cam, n in empty.items():
         report.counts[f"{cam} frames without detection"] = n
     return report
+
+
+def segment_key(
+    cfg: SegmentStage, encoder: SpatialSemanticEncoder, prompt: Prompt
+) -> StageKey | None:
+    """What fixes a mask result besides its frames (`pipeline.stages.cache`): not the
+    variant's name, so two variants of one source and prompt share their entries."""
+    params = {"segment": to_dict(cfg.segment), "prompt": prompt.text}
+    return stage_key(
+        "mask",
+        params,
+        encoder,
+        ("detector", "segmenter"),
+        device=cfg.segment.device,
+        ray=cfg.ray,
+        cache=cfg.cache,
+    )
+
+
+def pending(cfg: SegmentStage, imported: Path) -> tuple[int, int]:
+    """(episodes to compute, episodes) of segment@ on `imported` now: the feature cache's
+    misses (the status `s2 variant list` shows); every episode when the cache is off."""
+    store = Store(imported, "imported")
+    parsed = Prompt.parse(cfg.prompt, f"variants.{cfg.variant}.prompt")
+    key = segment_key(cfg, SpatialSemanticEncoder(cfg.models, cfg.segment, None), parsed)
+    if cfg.segment.method == "ground_truth" or key is None:
+        return store.n_episodes, store.n_episodes
+    cameras = select_cameras(store, cfg.cameras, f"variants.{cfg.variant}.cameras")
+    found = plan(key, store, cameras, check=False)
+    return len(found.misses), store.n_episodes
 
 
 STAGE = Stage("segment", "variant", config.segment_stage, build_masks, inputs=("imported",))

@@ -31,6 +31,7 @@ from pipeline import __version__, interrupts, schema
 from pipeline.config import StorageConfig
 from pipeline.errors import StoreError, os_error_message
 from pipeline.store import codecs, manifest
+from pipeline.store.digests import frames_hasher
 from pipeline.store.outputs import claim_output
 from pipeline.store.reader import Store
 
@@ -106,6 +107,7 @@ class _ArrayWriter:
         sink: queue.Queue[_Shard | None],
         group: zarr.Group,
         codec: codecs.ArrayCodec,
+        digest: bool = False,
     ) -> None:
         self.name = name
         self.row_shape = row_shape
@@ -128,6 +130,9 @@ class _ArrayWriter:
         self.filled = 0
         self.shards_written = 0
         self.rows = 0
+        # Per-episode frame digests (`pipeline.store.cache`), of the rows as zarr returns them.
+        self.hasher = frames_hasher() if digest else None
+        self.digests: list[str] = []
 
     def append(self, rows: np.ndarray) -> None:
         if rows.shape[1:] != self.row_shape:
@@ -147,6 +152,8 @@ class _ArrayWriter:
         while done < n:
             take = min(n - done, self.layout.shard_rows - self.filled)
             read_into(self.buffer[self.filled : self.filled + take], done, done + take)
+            if self.hasher is not None:
+                self.hasher.update(self.buffer[self.filled : self.filled + take])
             self.filled += take
             done += take
             if self.filled == self.layout.shard_rows:
@@ -162,6 +169,11 @@ class _ArrayWriter:
         self.buffer = np.empty_like(self.buffer)
         self.shards_written += 1
         self.filled = 0
+
+    def end_episode(self) -> None:
+        if self.hasher is not None:
+            self.digests.append(self.hasher.hexdigest())
+            self.hasher = frames_hasher()
 
     def finish(self) -> None:
         self._flush()
@@ -254,9 +266,11 @@ class StoreWriter:
         key = f"{schema.DATA}/{name}"
         shape, dt = tuple(row_shape), np.dtype(dtype)
         codec = codecs.codec_for(self.kind, key, shape, dt, self.storage)
+        # Lossless camera frames decode to the rows written: their digests can be taken here.
+        digest = schema.is_camera_array(self.kind, key, shape, dt) and not codec.lossy
         with self._io(), interrupts.deferred():  # a zarr call (see __init__)
             self.arrays[key] = _ArrayWriter(
-                self.tmp, key, shape, dt, self._queue, self.group, codec
+                self.tmp, key, shape, dt, self._queue, self.group, codec, digest
             )
 
     def append(self, name: str, rows: np.ndarray) -> None:
@@ -279,6 +293,8 @@ class StoreWriter:
         if total == (self.episode_ends[-1] if self.episode_ends else 0):
             raise StoreError(f"{self.path}: episode {len(self.episode_ends)} has no frames")
         self.episode_ends.append(total)
+        for a in self.arrays.values():
+            a.end_episode()
 
     def write_rows(self, arrays: dict[str, np.ndarray]) -> None:
         """Append rows to several `data/<name>` arrays at once; an array is declared on first
@@ -322,6 +338,10 @@ class StoreWriter:
         if open_rows:
             raise StoreError(f"{self.path}: rows after the last end_episode(): {open_rows}")
         interrupts.check()
+        for key, a in self.arrays.items():
+            if a.hasher is not None:
+                name = f"{schema.FRAMES_DIGEST_PREFIX}{key.removeprefix(schema.DATA + '/')}"
+                self._meta[name] = np.array(a.digests, dtype=str)
         with self._io(), interrupts.deferred():  # zarr calls: a signal is raised after them
             self._finish(attrs)
         self.claim.commit()
