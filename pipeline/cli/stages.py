@@ -9,9 +9,11 @@ this process instead of on Ray.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 from pathlib import Path
+from typing import Any
 
 from pipeline import config
 from pipeline.cli.options import Groups
@@ -148,7 +150,9 @@ def _add_variant(groups: Groups) -> None:
         "list",
         help="list variants with their source, prompt and stage status",
         description="Every variant with its source, prompt and whether its segment@ and "
-        "assemble@ stages are up to date (from `dvc status`).",
+        "assemble@ stages are up to date (from `dvc status`), and how many episodes its "
+        "depth@ and segment@ stages would compute now (the feature cache's misses; the "
+        "weights are hashed once for that).",
     )
     ls.add_argument("--params", type=Path, default=Path("params.yaml"))
     ls.add_argument("--json", action="store_true")
@@ -272,14 +276,39 @@ def _cmd_variant_list(args: argparse.Namespace) -> int:
     from pipeline.config.edit import list_variants
 
     rows = list_variants(args.params, with_status=not args.no_status)
+    todo = {} if args.no_status else _to_compute(args.params)
     if args.json:
-        print(json.dumps([dataclasses.asdict(r) for r in rows], indent=2))
+        out = []
+        for r in rows:
+            stages = (f"depth@{r.source}", f"segment@{r.name}")
+            counts = {s: dataclasses.asdict(todo[s]) for s in stages if s in todo}
+            out.append({**dataclasses.asdict(r), "to_compute": counts})
+        print(json.dumps(out, indent=2))
         return 0
     width = max((len(r.name) for r in rows), default=4)
     for r in rows:
         cams = f" cameras {','.join(r.cameras)}" if r.cameras else ""
         print(f"{r.name:<{width}}  {r.source}  {r.prompt!r}{cams}  [{r.status}]")
+        for stage in (f"depth@{r.source}", f"segment@{r.name}"):
+            if stage in todo:
+                print(f"{'':<{width}}    {todo[stage].text()}")
     return 0
+
+
+def _to_compute(params_file: Path) -> dict[str, Any]:
+    """Episodes each model stage would compute (feature cache misses), in a DVC project."""
+    from pipeline.stages.status import model_stage_inputs, pending_episodes
+
+    root = params_file.resolve().parent
+    if not (root / ".dvc").is_dir():
+        return {}
+    try:
+        inputs = model_stage_inputs(root)
+    except Exception:  # dvc raises many kinds; the status line above says what DVC said
+        return {}
+    params = config.load_params(params_file)
+    with contextlib.chdir(root):  # params' paths are the project's, as its stages see them
+        return pending_episodes(params, inputs)
 
 
 def _cmd_preview(args: argparse.Namespace) -> int:

@@ -80,13 +80,17 @@ def depth_key(cfg: DepthStage, encoder: SpatialSemanticEncoder) -> StageKey | No
     )
 
 
-def pending(cfg: DepthStage, imported: Path) -> tuple[int, int]:
+def pending(
+    cfg: DepthStage, imported: Path, encoder: SpatialSemanticEncoder | None = None
+) -> tuple[int, int]:
     """(episodes to compute, episodes) of depth@ on `imported` now: the feature cache's misses
-    (the status `s2 variant list` shows); every episode when the cache is off."""
+    (the status `s2 variant list` shows); every episode when the cache is off. `encoder`: one
+    that has hashed the weights already (one hash for many stages)."""
     store = Store(imported, "imported")
-    key = depth_key(cfg, SpatialSemanticEncoder(cfg.models, None, cfg.depth))
-    if cfg.depth.method == "ground_truth" or key is None:
+    if cfg.depth.method == "ground_truth" or not cfg.cache.enabled:
         return store.n_episodes, store.n_episodes
+    key = depth_key(cfg, encoder or SpatialSemanticEncoder(cfg.models, None, cfg.depth))
+    assert key is not None
     found = plan(key, store, select_cameras(store, None, "depth"), check=False)
     return len(found.misses), store.n_episodes
 

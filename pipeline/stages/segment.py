@@ -113,14 +113,19 @@ def segment_key(
     )
 
 
-def pending(cfg: SegmentStage, imported: Path) -> tuple[int, int]:
+def pending(
+    cfg: SegmentStage, imported: Path, encoder: SpatialSemanticEncoder | None = None
+) -> tuple[int, int]:
     """(episodes to compute, episodes) of segment@ on `imported` now: the feature cache's
-    misses (the status `s2 variant list` shows); every episode when the cache is off."""
+    misses (the status `s2 variant list` shows); every episode when the cache is off.
+    `encoder`: one that has hashed the weights already (one hash for many stages)."""
     store = Store(imported, "imported")
-    parsed = Prompt.parse(cfg.prompt, f"variants.{cfg.variant}.prompt")
-    key = segment_key(cfg, SpatialSemanticEncoder(cfg.models, cfg.segment, None), parsed)
-    if cfg.segment.method == "ground_truth" or key is None:
+    if cfg.segment.method == "ground_truth" or not cfg.cache.enabled:
         return store.n_episodes, store.n_episodes
+    parsed = Prompt.parse(cfg.prompt, f"variants.{cfg.variant}.prompt")
+    encoder = encoder or SpatialSemanticEncoder(cfg.models, cfg.segment, None)
+    key = segment_key(cfg, encoder, parsed)
+    assert key is not None
     cameras = select_cameras(store, cfg.cameras, f"variants.{cfg.variant}.cameras")
     found = plan(key, store, cameras, check=False)
     return len(found.misses), store.n_episodes

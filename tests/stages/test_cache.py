@@ -8,7 +8,9 @@ episode (`--no-cache`), and each run's count of computed episodes is asserted ex
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import json
 import logging
 import os
 import re
@@ -16,14 +18,23 @@ import shutil
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 import yaml
 
 from pipeline import schema
-from pipeline.config import CacheConfig, Params, depth_stage, parse_params, segment_stage
+from pipeline.config import (
+    CacheConfig,
+    Params,
+    depth_stage,
+    load_params,
+    parse_params,
+    segment_stage,
+)
 from pipeline.features.models.tiny import write_tiny_models
 from pipeline.sources.hdf5 import import_hdf5
 from pipeline.stages.cache import cache_dir
@@ -36,6 +47,7 @@ from pipeline.store import Store
 from pipeline.store.cache import recorded_digests
 from pipeline.store.digests import frames_digest
 from tests.conftest import REPO, hdf5_source, random_demo, write_robomimic
+from tests.dvc_repo import dvc, edit_params, lock_md5, make_dvc_repo, ran
 
 CAM = "agentview_image"
 PROMPT = "rice. bowl."
@@ -266,3 +278,114 @@ def test_the_default_cache_is_s2s_own_cache_folder(monkeypatch: pytest.MonkeyPat
     monkeypatch.delenv("S2_CACHE_DIR")
     monkeypatch.setenv("XDG_CACHE_HOME", "/xdg")
     assert cache_dir(Params().cache) == Path("/xdg/s2-pipeline/features")
+
+
+REPO_PARAMS = """\
+models:
+  dir: weights
+  detector: {{id: IDEA-Research/grounding-dino-tiny, revision: main}}
+  segmenter: {{id: facebook/sam2.1-hiera-tiny, revision: main}}
+  depth: {{id: depth-anything/Depth-Anything-V2-Small-hf, revision: main}}
+sources:
+  rice: {{kind: hdf5, path: data/raw/rice.hdf5, cameras: [{cam}]}}
+depth: {{batch_size: 2}}
+segment: {{batch_size: 2}}
+variants:
+  rice: {{source: rice, prompt: "rice. bowl."}}
+ray: {{enabled: false, threads_per_actor: 1, frames_per_task: 2}}
+cache: {{dir: {cache}}}
+experiments: {{}}
+"""
+
+
+def _project(root: Path, tiny: Path, seeds: list[int]) -> Path:
+    repo = make_dvc_repo(root, REPO_PARAMS.format(cam=CAM, cache=root.parent / "cache"))
+    shutil.copytree(tiny, repo / "weights")
+    (repo / "data/raw").mkdir(parents=True)
+    write_source(repo / "data/raw/rice.hdf5", seeds)
+    return repo
+
+
+def test_variant_list_says_what_each_model_stage_would_compute(
+    tiny: Path, tmp_path: Path, run_cli: Any
+) -> None:
+    repo = _project(tmp_path / "repo", tiny, [0, 1, 2])
+    params_file = repo / "params.yaml"
+    rc, out, _ = run_cli("variant", "list", "--params", params_file)
+    assert rc == 0 and "depth@rice: its imported store is not built yet" in out
+    src = repo / "data/imported/rice.zarr"
+    src.parent.mkdir(parents=True)
+    import_hdf5(hdf5_source(repo / "data/raw/rice.hdf5", cameras=[CAM]), src)
+    rc, out, _ = run_cli("variant", "list", "--params", params_file)
+    assert "depth@rice: 3 of 3 episodes to compute" in out
+    assert "segment@rice: 3 of 3 episodes to compute" in out
+    with contextlib.chdir(repo):  # params' paths are the project's
+        build_depth(depth_stage(load_params(params_file)), src, tmp_path / "d.zarr")
+    rc, out, _ = run_cli("variant", "list", "--params", params_file, "--json")
+    counts = json.loads(out)[0]["to_compute"]
+    assert (counts["depth@rice"]["todo"], counts["depth@rice"]["total"]) == (0, 3)
+    assert counts["segment@rice"]["todo"] == 3
+
+
+@pytest.mark.slow  # dvc repro of four stages, twice, and a forced re-run
+def test_dvc_repro_of_a_grown_source_computes_the_new_episodes_only(
+    tiny: Path, tmp_path: Path
+) -> None:
+    """Under DVC: the import changes, so depth@, segment@ and assemble@ run, and the model
+    stages compute only the new episode; forced cold re-runs give the same dvc.lock md5s."""
+    repo = _project(tmp_path / "repo", tiny, [0, 1, 2])
+    stages = {"import@rice", "depth@rice", "segment@rice", "assemble@rice"}
+    assert ran(dvc(repo, "repro")) == stages
+    write_source(repo / "data/raw/rice.hdf5", [0, 1, 2, 3])
+    res = dvc(repo, "repro")
+    assert ran(res) == stages
+    assert res.stdout.count("4 episodes, ") >= 3
+    assert res.stdout.count("(1 computed, 3 from the feature cache)") == 2
+    grown = lock_md5(repo)
+    edit_params(repo, {"cache.enabled": False})  # no stage lists cache.*: nothing re-runs
+    assert ran(dvc(repo, "repro")) == set()
+    res = dvc(repo, "repro", "-f", "--single-item", "depth@rice", "segment@rice")
+    assert "from the feature cache" not in res.stdout
+    assert lock_md5(repo) == grown
+
+
+@pytest.mark.slow  # a Ray cluster
+def test_a_ray_stage_killed_from_outside_resumes(tiny: Path, tmp_path: Path, ray_head: Any) -> None:
+    """segment@ on Ray, the driver's whole process group SIGKILLed once 3 of 12 episodes are
+    kept: the re-run (on Ray) computes only what was not kept, and equals a local cold run."""
+    src = imported(tmp_path, "src", list(range(12)))
+    cache = tmp_path / "cache"
+    p = params(tiny, cache, ray={"enabled": True, "actors": 1})
+    (tmp_path / "params.yaml").write_text(
+        yaml.safe_dump(
+            {
+                "models": {"dir": str(tiny)},
+                "segment": {"batch_size": 2},
+                "ray": {"actors": 1, "threads_per_actor": 1, "frames_per_task": 2},
+                "cache": {"dir": str(cache)},
+            }
+        )
+    )
+    out = tmp_path / "out.zarr"
+    cmd = [sys.executable, "-m", "pipeline.cli", "segment", str(src), str(out)]
+    cmd += ["--params", str(tmp_path / "params.yaml"), "--prompt", PROMPT, "--name", "v"]
+    env = {**os.environ, "PYTHONPATH": str(REPO), "RAY_ADDRESS": ray_head.address}
+    proc = subprocess.Popen(
+        cmd,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    deadline = time.time() + 300
+    while time.time() < deadline and len(entries(cache)) < 3 and proc.poll() is None:
+        time.sleep(0.01)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    kept = len(entries(cache))
+    assert 3 <= kept < 12 and not out.exists()
+    again = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert COUNTS.search(again.stdout).groups() == (str(12 - kept), str(kept))  # type: ignore[union-attr]
+    local = dataclasses.replace(p, ray=dataclasses.replace(p.ray, enabled=False))
+    assert_same_store(out, cold("segment", local, src, tmp_path / "cold.zarr"))
