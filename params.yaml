@@ -35,6 +35,9 @@ variants:               # a variant = a source seen through a prompt
   cereal: {source: scoop_cereal, prompt: "cereal. bowl."}
 
 ray: {address: null, num_gpus_per_actor: 0, actors: 1}   # null: local, or RAY_ADDRESS
+# Per-episode results of depth@ / segment@, so a killed stage resumes and new episodes are all a
+# grown source computes (docs/variants.md). dir null: ~/.cache/s2-pipeline/features.
+cache: {enabled: true, dir: null}
 
 # train@<name> -> models/<name>/, evaluate@<name> -> metrics/<name>/. An experiment names its
 # variant and holds two dicts, each only what differs from the defaults (the paper's recipe,

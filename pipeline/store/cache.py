@@ -7,14 +7,16 @@ place, so a killed writer leaves no entry, only a temporary file that the next r
 
 - `<key>.npz`: a zip of `.npy` members (numpy's own format, read with `allow_pickle=False`),
   `<part>/<array>.npy`, the parts in the order the stage wrote them (one per work item, so
-  memory follows a work item, not the episode). Fixed member dates make equal arrays equal
-  bytes, so two writers of one key write the same file.
+  memory follows a work item, not the episode); integer arrays (masks, detections) deflated,
+  float maps (depth) stored as they are. Fixed member dates make equal arrays equal bytes, so
+  two writers of one key write the same file.
 - `<key>.json`: the record: what the key was made of (for a person debugging a miss), the
-  parts' arrays, dtypes and shapes, and the `.npz`'s sha256. Written last: it commits the entry.
+  parts' arrays, dtypes and shapes, the `.npz`'s sha256, and a sha256 of the record itself.
+  Written last: it commits the entry.
 
-An entry is used only when its `.npz` has the recorded sha256 and the recorded rows; a damaged
-one is said in one line and computed again (its new result replaces it), never used. A cache
-that cannot be written is said once and the stage goes on without it.
+An entry is used only when its record checks and its `.npz` has the recorded sha256 and rows;
+a damaged one is said in one line and computed again (its new result replaces it), never used.
+A cache that cannot be written is said once and the stage goes on without it.
 
 The frame digest rule is here too, once: sha256 over an episode's uint8 frames of one camera
 as a reader decodes them, rows in order. The writer records it at import
@@ -51,6 +53,7 @@ log = logging.getLogger(__name__)
 FORMAT = 1  # the entry layout below; a new layout is a new folder, never a misread
 _DATE = (1980, 1, 1, 0, 0, 0)  # zip's earliest date: members carry no time, bytes stay equal
 _HEX64 = re.compile(r"[0-9a-f]{64}")
+_DEFLATED = zipfile.ZIP_DEFLATED
 Part = dict[str, np.ndarray]
 
 
@@ -98,6 +101,12 @@ def key_of(parts: dict[str, Any]) -> str:
     """The key of JSON-able `parts`: the same parts, the same key, whatever the dict order."""
     text = json.dumps(parts, sort_keys=True, separators=(",", ":"), default=str)
     return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _record_sha256(record: dict[str, Any]) -> str:
+    """The record's own checksum: of its content, whatever the spacing of its file."""
+    rest = {k: v for k, v in record.items() if k != "record_sha256"}
+    return hashlib.sha256(json.dumps(rest, sort_keys=True, default=str).encode()).hexdigest()
 
 
 def _sha256(path: Path) -> str:
@@ -176,7 +185,9 @@ class Entry:
         for name, rows in part.items():
             arr = np.ascontiguousarray(rows)
             info = zipfile.ZipInfo(f"{k}/{name}.npy", date_time=_DATE)
-            info.compress_type = zipfile.ZIP_DEFLATED
+            # Masks, labels and counts deflate many times over; float maps barely, and
+            # inflating them would cost a cached episode more than its copy.
+            info.compress_type = zipfile.ZIP_STORED if arr.dtype.kind == "f" else _DEFLATED
             info._compresslevel = 1  # type: ignore[attr-defined]  # fast: a cache, not an archive
             with self.zf.open(info, "w", force_zip64=True) as f:
                 np.lib.format.write_array(f, arr, allow_pickle=False)
@@ -205,6 +216,7 @@ class Entry:
             "key_parts": self.record,
             "written_by": {"s2-pipeline": __version__, "host": socket.gethostname()},
         }
+        record["record_sha256"] = _record_sha256(record)
         os.replace(self.tmp, npz)
         tmp = self.cache.tmp_path(self.key, ".json")
         tmp.write_text(json.dumps(record, indent=1, sort_keys=True, default=str) + "\n")
@@ -274,21 +286,23 @@ class FeatureCache:
         `frames` rows); a damaged one is said in one line and treated as absent."""
         rec = self.path(key, ".json")
         try:
-            text = rec.read_text()
+            text = rec.read_bytes()
         except (FileNotFoundError, NotADirectoryError):
             return None
         except OSError as exc:
             return self._damaged(rec, os_error_message(exc))
         try:
-            record = json.loads(text)
+            record = json.loads(text.decode())
             layout = record["parts"]
             ok = (
-                record.get("format") == FORMAT
+                isinstance(record, dict)
+                and record.get("record_sha256") == _record_sha256(record)
+                and record.get("format") == FORMAT
                 and record.get("key") == key
                 and isinstance(layout, list)
                 and sum(int(p[0][2][0]) for p in layout if p) == frames == record.get("frames")
             )
-        except (ValueError, KeyError, TypeError, IndexError):
+        except (ValueError, KeyError, TypeError, IndexError, AttributeError):
             ok = False
         if not ok:
             return self._damaged(rec, "its record is not one of this key and episode")

@@ -130,7 +130,7 @@ class _ArrayWriter:
         self.filled = 0
         self.shards_written = 0
         self.rows = 0
-        # Per-episode frame digests (`pipeline.store.cache`), of the rows as zarr returns them.
+        # Per-episode frame digests (`pipeline.store.digests`), of the rows as zarr returns them.
         self.hasher = frames_hasher() if digest else None
         self.digests: list[str] = []
 
