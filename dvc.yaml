@@ -74,6 +74,7 @@ stages:
         - pipeline/stages/runner.py
         - pipeline/store/__init__.py
         - pipeline/store/codecs.py
+        - pipeline/store/digests.py
         - pipeline/store/identity.py
         - pipeline/store/manifest.py
         - pipeline/store/outputs.py
@@ -123,6 +124,7 @@ stages:
         - pipeline/prompt.py
         - pipeline/schema.py
         - pipeline/stages/__init__.py
+        - pipeline/stages/cache.py
         - pipeline/stages/common.py
         - pipeline/stages/depth.py
         - pipeline/stages/ground_truth.py
@@ -130,7 +132,9 @@ stages:
         - pipeline/stages/runner.py
         - pipeline/stages/tasks.py
         - pipeline/store/__init__.py
+        - pipeline/store/cache.py
         - pipeline/store/codecs.py
+        - pipeline/store/digests.py
         - pipeline/store/identity.py
         - pipeline/store/manifest.py
         - pipeline/store/outputs.py
@@ -183,6 +187,7 @@ stages:
         - pipeline/prompt.py
         - pipeline/schema.py
         - pipeline/stages/__init__.py
+        - pipeline/stages/cache.py
         - pipeline/stages/common.py
         - pipeline/stages/ground_truth.py
         - pipeline/stages/report.py
@@ -190,7 +195,9 @@ stages:
         - pipeline/stages/segment.py
         - pipeline/stages/tasks.py
         - pipeline/store/__init__.py
+        - pipeline/store/cache.py
         - pipeline/store/codecs.py
+        - pipeline/store/digests.py
         - pipeline/store/identity.py
         - pipeline/store/manifest.py
         - pipeline/store/outputs.py
@@ -239,6 +246,7 @@ stages:
         - pipeline/stages/runner.py
         - pipeline/store/__init__.py
         - pipeline/store/codecs.py
+        - pipeline/store/digests.py
         - pipeline/store/identity.py
         - pipeline/store/manifest.py
         - pipeline/store/outputs.py
@@ -291,7 +299,9 @@ stages:
         - pipeline/stages/report.py
         - pipeline/stages/runner.py
         - pipeline/store/__init__.py
+        - pipeline/store/cache.py
         - pipeline/store/codecs.py
+        - pipeline/store/digests.py
         - pipeline/store/identity.py
         - pipeline/store/manifest.py
         - pipeline/store/outputs.py
@@ -367,7 +377,9 @@ stages:
         - pipeline/stages/report.py
         - pipeline/stages/runner.py
         - pipeline/store/__init__.py
+        - pipeline/store/cache.py
         - pipeline/store/codecs.py
+        - pipeline/store/digests.py
         - pipeline/store/identity.py
         - pipeline/store/manifest.py
         - pipeline/store/outputs.py

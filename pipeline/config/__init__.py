@@ -42,6 +42,7 @@ from pipeline.config.parse import (
 )
 from pipeline.config.sections import (
     BagSourceConfig,
+    CacheConfig,
     DepthConfig,
     FeatureMethod,
     Hdf5SourceConfig,
@@ -79,6 +80,7 @@ __all__ = [
     "TRAIN",
     "AssembleStage",
     "BagSourceConfig",
+    "CacheConfig",
     "ConfigError",
     "DepthConfig",
     "DepthStage",
