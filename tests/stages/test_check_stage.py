@@ -85,7 +85,7 @@ def test_a_noop_repro_runs_nothing(repo: Path) -> None:
                 "experiments: {}",
                 "experiments:\n  e:\n    variant: v\n    devcie: cpu\n    train: {}\n    eval: {}",
             ),
-            "unknown key experiments.e.devcie (known keys: variant, device, train, eval)",
+            "unknown key experiments.e.devcie (known keys: variant, device, threads, train, eval)",
         ),
     ],
 )
