@@ -33,7 +33,12 @@ def pytest_configure(config: pytest.Config) -> None:
     """Ray 2.61 clusters use token authentication by default, and `ray start` refuses to start
     without a token (only a local `ray.init()` makes one, in ~/.ray). The run gets a token of
     its own, so it passes on a machine that never ran Ray and leaves ~/.ray untouched; every
-    client (in-process, stage scripts, `dvc repro`) inherits RAY_AUTH_TOKEN_PATH."""
+    client (in-process, stage scripts, `dvc repro`) inherits RAY_AUTH_TOKEN_PATH. Likewise the
+    caches (file digests, per-episode features) of work done outside a test function
+    (session and module fixtures) go to a folder of the run's own, never ~/.cache."""
+    caches = Path(tempfile.mkdtemp(prefix="s2-test-cache-"))
+    os.environ["S2_CACHE_DIR"] = str(caches)
+    config.add_cleanup(lambda: shutil.rmtree(caches, ignore_errors=True))
     if "RAY_AUTH_TOKEN_PATH" in os.environ:
         return
     folder = Path(tempfile.mkdtemp(prefix="s2-ray-token-"))

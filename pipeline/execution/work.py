@@ -99,8 +99,8 @@ def run_tasks(
     total = sum(i.frames for i in items) + sum(h.frames for h in cached.values())
     bar = tqdm(total=total, desc=desc, unit="frame", disable=not progress)
     results = zip(items, executor.map(task, items), strict=True)  # lazy, in item order
-    pending = next(results, None)
     try:
+        pending = next(results, None)  # the first item may fail (Ray's start): bar closed
         for episode in episodes:
             if episode in cached:
                 for part in cached[episode].parts():

@@ -203,7 +203,8 @@ def _depth(
     params.write_text(yaml.safe_dump({"ray": {"enabled": True, **ray}}))
     out = tmp / name / "depth.zarr"
     out.parent.mkdir()
-    job = cli_job("depth", imported, out, "--params", params, "--models-dir", tiny)
+    # --no-cache: an earlier variant's episodes in the pool's cache would skip Ray altogether
+    job = cli_job("depth", imported, out, "--params", params, "--models-dir", tiny, "--no-cache")
     return job, out
 
 

@@ -335,15 +335,15 @@ def test_dvc_repro_of_a_grown_source_computes_the_new_episodes_only(
     stages compute only the new episode; forced cold re-runs give the same dvc.lock md5s."""
     repo = _project(tmp_path / "repo", tiny, [0, 1, 2])
     stages = {"import@rice", "depth@rice", "segment@rice", "assemble@rice"}
-    assert ran(dvc(repo, "repro")) == stages
+    assert ran(dvc(repo, "repro")) == {"check", *stages}  # check: its first run
     write_source(repo / "data/raw/rice.hdf5", [0, 1, 2, 3])
     res = dvc(repo, "repro")
     assert ran(res) == stages
     assert res.stdout.count("4 episodes, ") >= 3
     assert res.stdout.count("(1 computed, 3 from the feature cache)") == 2
     grown = lock_md5(repo)
-    edit_params(repo, {"cache.enabled": False})  # no stage lists cache.*: nothing re-runs
-    assert ran(dvc(repo, "repro")) == set()
+    edit_params(repo, {"cache.enabled": False})  # no stage lists cache.*: only the check runs
+    assert ran(dvc(repo, "repro")) == {"check"}
     res = dvc(repo, "repro", "-f", "--single-item", "depth@rice", "segment@rice")
     assert "from the feature cache" not in res.stdout
     assert lock_md5(repo) == grown

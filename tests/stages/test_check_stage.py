@@ -68,7 +68,7 @@ def test_a_noop_repro_runs_nothing(repo: Path) -> None:
         (  # a misspelt section: no stage lists it, so DVC alone would run nothing
             ("depth: {", "depht: {"),
             "unknown key depht (known keys: sources, models, depth, segment, variants, ray, "
-            "experiments)",
+            "cache, experiments)",
         ),
         (  # a misspelt key of a section depth@ reads: DVC alone would run depth@rice
             ("batch_size: 8", "batchsize: 8"),

@@ -167,7 +167,7 @@ def test_a_stage_dvc_restores_from_its_run_cache(big: dict[str, Path], tmp_path:
     stage, key = "import@scoop_rice", "sources.scoop_rice.storage"
     for images in ("jpegxl", "zstd"):  # two runs in the run-cache
         edit_params(repo, {key: {"images": images}})
-        assert ran(dvc(repo, "repro", stage)) == {stage}
+        assert ran(dvc(repo, "repro", stage)) == {"check", stage}  # a params edit: checked
     edit_params(repo, {key: {"images": "lz4"}})
     out = repo / "data" / "imported" / "scoop_rice.zarr"
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
@@ -190,7 +190,7 @@ def test_a_stage_dvc_restores_from_its_run_cache(big: dict[str, Path], tmp_path:
     assert (out.parent / f".{out.name}.lock").exists()
     edit_params(repo, {key: {"images": "zstd"}})
     res = dvc(repo, "repro", stage)
-    assert ran(res) == set() and "skipping run" in res.stdout, res.stdout
+    assert ran(res) == {"check"} and "skipping run" in res.stdout, res.stdout
     assert _shown(repo) == [], "git status shows the killed writer's leftovers"
     assert main(["inspect", str(out)]) == 0  # the next s2 process that opens it
     assert sorted(p.name for p in out.parent.iterdir()) == [".gitignore", out.name]
