@@ -67,6 +67,10 @@ stages:
         - pipeline/sources/hdf5/importer.py
         - pipeline/sources/hdf5/layout.py
         - pipeline/sources/hdf5/plan.py
+        - pipeline/sources/lerobot/__init__.py
+        - pipeline/sources/lerobot/importer.py
+        - pipeline/sources/lerobot/layout.py
+        - pipeline/sources/lerobot/reading.py
         - pipeline/sources/nonfinite.py
         - pipeline/stages/__init__.py
         - pipeline/stages/importing.py
@@ -76,6 +80,8 @@ stages:
         - pipeline/store/codecs.py
         - pipeline/store/digests.py
         - pipeline/store/identity.py
+        - pipeline/store/leftovers.py
+        - pipeline/store/locks.py
         - pipeline/store/manifest.py
         - pipeline/store/outputs.py
         - pipeline/store/reader.py
@@ -119,6 +125,8 @@ stages:
         - pipeline/features/models/depth.py
         - pipeline/features/models/grounded_sam2.py
         - pipeline/features/models/loading.py
+        - pipeline/features/models/sam2_video.py
+        - pipeline/features/tracking.py
         - pipeline/interrupts.py
         - pipeline/process.py
         - pipeline/prompt.py
@@ -136,6 +144,8 @@ stages:
         - pipeline/store/codecs.py
         - pipeline/store/digests.py
         - pipeline/store/identity.py
+        - pipeline/store/leftovers.py
+        - pipeline/store/locks.py
         - pipeline/store/manifest.py
         - pipeline/store/outputs.py
         - pipeline/store/reader.py
@@ -182,6 +192,8 @@ stages:
         - pipeline/features/models/depth.py
         - pipeline/features/models/grounded_sam2.py
         - pipeline/features/models/loading.py
+        - pipeline/features/models/sam2_video.py
+        - pipeline/features/tracking.py
         - pipeline/interrupts.py
         - pipeline/process.py
         - pipeline/prompt.py
@@ -199,6 +211,8 @@ stages:
         - pipeline/store/codecs.py
         - pipeline/store/digests.py
         - pipeline/store/identity.py
+        - pipeline/store/leftovers.py
+        - pipeline/store/locks.py
         - pipeline/store/manifest.py
         - pipeline/store/outputs.py
         - pipeline/store/reader.py
@@ -248,6 +262,8 @@ stages:
         - pipeline/store/codecs.py
         - pipeline/store/digests.py
         - pipeline/store/identity.py
+        - pipeline/store/leftovers.py
+        - pipeline/store/locks.py
         - pipeline/store/manifest.py
         - pipeline/store/outputs.py
         - pipeline/store/reader.py
@@ -259,6 +275,82 @@ stages:
         - variants.${key}
       outs:
         - data/datasets/${key}.zarr
+
+  # An assembled dataset in another trainer's layout (docs/formats.md), one per `exports` entry
+  # (none by default): data/exports/<name> is a zarr-2 replay buffer, a robomimic HDF5 file or
+  # a LeRobot folder, as `to` says.
+  export:
+    foreach: ${exports}
+    do:
+      cmd: >-
+        python stages/export.py ${key} --dataset data/datasets/${item.variant}.zarr
+        --out data/exports/${key}
+      deps:
+        - params.checked
+        - data/datasets/${item.variant}.zarr
+        - pipeline/__init__.py
+        - pipeline/config/__init__.py
+        - pipeline/config/experiments.py
+        - pipeline/config/parse.py
+        - pipeline/config/sections.py
+        - pipeline/config/stages.py
+        - pipeline/config/yaml_file.py
+        - pipeline/errors.py
+        - pipeline/exports/__init__.py
+        - pipeline/exports/common.py
+        - pipeline/exports/diffusion_policy.py
+        - pipeline/exports/lerobot.py
+        - pipeline/exports/lerobot_stats.py
+        - pipeline/exports/robomimic.py
+        - pipeline/interrupts.py
+        - pipeline/process.py
+        - pipeline/prompt.py
+        - pipeline/schema.py
+        - pipeline/sources/__init__.py
+        - pipeline/sources/bags/__init__.py
+        - pipeline/sources/bags/clocks.py
+        - pipeline/sources/bags/episode.py
+        - pipeline/sources/bags/fields.py
+        - pipeline/sources/bags/files.py
+        - pipeline/sources/bags/frames.py
+        - pipeline/sources/bags/images.py
+        - pipeline/sources/bags/importer.py
+        - pipeline/sources/bags/info.py
+        - pipeline/sources/bags/reading.py
+        - pipeline/sources/bags/resample.py
+        - pipeline/sources/bags/streams.py
+        - pipeline/sources/digest.py
+        - pipeline/sources/filetype.py
+        - pipeline/sources/hdf5/__init__.py
+        - pipeline/sources/hdf5/access.py
+        - pipeline/sources/hdf5/importer.py
+        - pipeline/sources/hdf5/layout.py
+        - pipeline/sources/hdf5/plan.py
+        - pipeline/sources/lerobot/__init__.py
+        - pipeline/sources/lerobot/importer.py
+        - pipeline/sources/lerobot/layout.py
+        - pipeline/sources/lerobot/reading.py
+        - pipeline/sources/nonfinite.py
+        - pipeline/stages/__init__.py
+        - pipeline/stages/export.py
+        - pipeline/stages/report.py
+        - pipeline/stages/runner.py
+        - pipeline/store/__init__.py
+        - pipeline/store/codecs.py
+        - pipeline/store/digests.py
+        - pipeline/store/identity.py
+        - pipeline/store/leftovers.py
+        - pipeline/store/locks.py
+        - pipeline/store/manifest.py
+        - pipeline/store/outputs.py
+        - pipeline/store/reader.py
+        - pipeline/store/writer.py
+        - s2-zarr-codecs/s2_zarr_codecs/__init__.py
+        - stages/export.py
+      params:
+        - exports.${key}
+      outs:
+        - data/exports/${key}
 
   # An experiment trains on its variant's dataset. `[rgb]` experiments read the camera of the
   # imported store that dataset was built from (checked to be it); DVC cannot name that store
@@ -303,6 +395,8 @@ stages:
         - pipeline/store/codecs.py
         - pipeline/store/digests.py
         - pipeline/store/identity.py
+        - pipeline/store/leftovers.py
+        - pipeline/store/locks.py
         - pipeline/store/manifest.py
         - pipeline/store/outputs.py
         - pipeline/store/reader.py
@@ -369,6 +463,7 @@ stages:
         - pipeline/features/models/depth.py
         - pipeline/features/models/grounded_sam2.py
         - pipeline/features/models/loading.py
+        - pipeline/features/models/sam2_video.py
         - pipeline/interrupts.py
         - pipeline/process.py
         - pipeline/prompt.py
@@ -381,6 +476,8 @@ stages:
         - pipeline/store/codecs.py
         - pipeline/store/digests.py
         - pipeline/store/identity.py
+        - pipeline/store/leftovers.py
+        - pipeline/store/locks.py
         - pipeline/store/manifest.py
         - pipeline/store/outputs.py
         - pipeline/store/reader.py

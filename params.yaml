@@ -39,6 +39,11 @@ ray: {address: null, num_gpus_per_actor: 0, actors: null}   # address null: loca
 # grown source computes (docs/variants.md). dir null: ~/.cache/s2-pipeline/features.
 cache: {enabled: true, dir: null}
 
+# export@<name> -> data/exports/<name>: a variant's dataset in another trainer's layout
+# (docs/formats.md), to: diffusion-policy, robomimic or lerobot; rgb: false leaves the camera
+# frames out. For example: rice_robomimic: {variant: rice, to: robomimic}
+exports: {}
+
 # train@<name> -> models/<name>/, evaluate@<name> -> metrics/<name>/. An experiment names its
 # variant and holds two dicts, each only what differs from the defaults (the paper's recipe,
 # pipeline/config/experiments.py): `train`, which train@ tracks (a new policy is evaluated

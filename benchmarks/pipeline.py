@@ -69,7 +69,7 @@ from pipeline.config import (
     SegmentConfig,
     SegmentStage,
 )
-from pipeline.execution import Executor, Result, Task, WorkItem
+from pipeline.execution import Executor, Frames, Result, Run, Task, WorkItem
 from pipeline.execution.ray_executor import RayExecutor
 from pipeline.features.models.depth import DepthAnything
 from pipeline.features.models.grounded_sam2 import GroundingDino, Sam2
@@ -243,11 +243,23 @@ class Probed:
     def batch(self) -> int:
         return self.inner.batch
 
-    def open(self) -> Callable[[WorkItem], Result]:
+    @property
+    def store(self) -> str:
+        return self.inner.store
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return self.inner.cameras
+
+    @property
+    def whole_episodes(self) -> bool:
+        return self.inner.whole_episodes
+
+    def open(self) -> Run:
         run = self.inner.open()
 
-        def probed(item: WorkItem) -> Result:
-            out = dict(run(item))
+        def probed(item: WorkItem, given: Frames | None = None) -> Result:
+            out = dict(run(item, given))
             omp = os.environ.get("OMP_NUM_THREADS", "")
             passive = os.environ.get("OMP_WAIT_POLICY", "").lower() == "passive"
             out[PROBE[0]] = np.array([torch.get_num_threads()])
@@ -572,6 +584,7 @@ def params_text(depth: DepthConfig, seg: SegmentConfig) -> str:
         "variants": {"rice": {"source": "bench", "prompt": PROMPT}},
         "ray": {"actors": 1},
         "experiments": {},  # no train@ / evaluate@ here
+        "exports": {},  # nor export@
     }
     text = yaml.safe_dump(sections, default_flow_style=None, sort_keys=False, width=100)
     return "# benchmarks/pipeline.py: real-size models with random weights in weights/\n" + text

@@ -19,6 +19,13 @@ noise), side by side in one run, for each `storage.images` choice (lz4, zstd, jp
    store (128x128 frames) with each choice, to a local-directory remote in a temporary git + DVC
    repository.
 
+5. Real recordings (../shared/realdata, or --realdata): the robomimic Lift image84 file and the
+   camera images of the ROS bags. For each camera: the source's own bytes, every lossless
+   candidate over the whole stream (those `images: auto` measures and the others), what auto
+   chose on its sample and the store's camera bytes, import time against a plain read plus the
+   chosen codec's own encode, and a random 16-frame window read against an uncompressed store
+   of the same chunking.
+
 Ratios and goals are printed last. --quick makes everything small (a smoke run, ~1 minute).
 """
 
@@ -34,6 +41,10 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+# Run as a script, this folder is sys.path[0], where benchmarks/pipeline.py would hide the
+# `pipeline` package: the repository root goes first, as in benchmarks/features.py.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import h5py
 import numpy as np
@@ -126,6 +137,24 @@ def best(fns: dict[str, Callable[[], object]], repeat: int) -> dict[str, float]:
             t = time.perf_counter()
             fn()
             times[name] = min(times[name], time.perf_counter() - t)
+    return times
+
+
+def best_cpu(fns: dict[str, Callable[[], object]], repeat: int) -> dict[str, float]:
+    """Least CPU time (every thread of this process) of each function: on a shared machine
+    the fairer comparison, as other processes' load does not count."""
+    import resource
+
+    def cpu() -> float:
+        r = resource.getrusage(resource.RUSAGE_SELF)
+        return r.ru_utime + r.ru_stime
+
+    times = dict.fromkeys(fns, float("inf"))
+    for _ in range(repeat):
+        for name, fn in fns.items():
+            t = cpu()
+            fn()
+            times[name] = min(times[name], cpu() - t)
     return times
 
 
@@ -254,6 +283,192 @@ def chunk_section(label: str, episodes: list[np.ndarray], work: Path, windows: i
         print(f"[chunks {label}] {c:6s} " + " | ".join(cells))
 
 
+# -- 5. real recordings -----------------------------------------------------------------------
+
+
+def real_candidates() -> dict[str, tuple[Callable[[np.ndarray], bytes], int]]:
+    """Every lossless candidate measured on the real files: encoder and frames per chunk."""
+    import numcodecs
+    from s2_zarr_codecs import DeltaZstd
+
+    from pipeline.store import codecs
+
+    def named(images: ImageCodec, chunk: int) -> tuple[Callable[[np.ndarray], bytes], int]:
+        cfg = StorageConfig(images=images, chunk_frames=chunk)
+        return codecs.codec_for(
+            "imported", "data/cam_image", (8, 8, 3), np.dtype("u1"), cfg
+        ).encode, chunk
+
+    out: dict[str, tuple[Callable[[np.ndarray], bytes], int]] = {
+        f"{c}@{n}": named(c, n) for c, n in codecs.AUTO_CANDIDATES
+    }
+
+    def plain(codec: Any) -> Callable[[np.ndarray], bytes]:
+        return lambda x: bytes(codec.encode(x))
+
+    for level in (3, 9):
+        out[f"plain zstd-{level}@16"] = (plain(numcodecs.Zstd(level=level)), 16)
+    for clevel in (3, 5):
+        b = numcodecs.Blosc("zstd", clevel, numcodecs.Blosc.SHUFFLE, blocksize=0)
+        out[f"blosc zstd-{clevel} shuffle@16"] = (plain(b), 16)
+    out["delta-zstd-3@32"] = (DeltaZstd(level=3).encode_frames, 32)
+    out["delta-zstd@64"] = named("delta-zstd", 64)
+    out["h264-lossless@16"] = named("h264-lossless", 16)
+    out["h264-lossless@32"] = named("h264-lossless", 32)
+    return out
+
+
+def encoded_bytes(encode: Callable[[np.ndarray], bytes], chunk: int, frames: np.ndarray) -> int:
+    return sum(
+        len(encode(np.ascontiguousarray(frames[s : s + chunk])))
+        for s in range(0, len(frames), chunk)
+    )
+
+
+def bag_frames(path: Path, work: Path) -> dict[str, tuple[np.ndarray, int]]:
+    """Each image topic of a bag: its frames (the project's decoder) and their message bytes."""
+    from pipeline.sources.bags.files import Stager, find_bags
+    from pipeline.sources.bags.images import decode_image
+    from pipeline.sources.bags.reading import deserialize, messages, open_bag
+
+    out: dict[str, tuple[list[np.ndarray], int]] = {}
+    for bag in find_bags([path]):
+        with open_bag(bag, Stager(work / "stage")) as reader:
+            conns = [
+                c for c in reader.connections if c.msgtype.endswith(("/Image", "/CompressedImage"))
+            ]
+            for conn, _, raw in messages(reader, conns, bag):
+                msg = deserialize(reader, raw, conn, bag)
+                frame = decode_image(msg, conn.topic)
+                if frame.ndim == 3 and frame.shape[-1] == 3 and frame.dtype == np.uint8:
+                    frames, size = out.get(conn.topic, ([], 0))
+                    out[conn.topic] = ([*frames, frame], size + len(msg.data))
+    return {t: (np.stack(f), n) for t, (f, n) in out.items() if min(f[0].shape[:2]) >= 8}
+
+
+def window_reads(arr: Any, windows: int) -> float:
+    """ms per random 16-frame window (or the whole array, if shorter) through zarr."""
+    n = arr.shape[0]
+    width = min(WINDOW, n)
+    starts = np.random.default_rng(0).integers(0, n - width + 1, windows)
+    t = time.perf_counter()
+    for s in starts:
+        np.asarray(arr[int(s) : int(s) + width])
+    return (time.perf_counter() - t) / windows * 1e3
+
+
+def uncompressed_like(path: Path, frames: np.ndarray, chunk: int, shard: int) -> Any:
+    import zarr
+
+    arr = zarr.create_array(
+        path, shape=frames.shape, dtype=frames.dtype, chunks=(chunk, *frames.shape[1:]),
+        shards=(shard, *frames.shape[1:]), compressors=None, fill_value=0,
+    )  # fmt: skip
+    arr[:] = frames
+    return arr
+
+
+def real_camera(
+    label: str, frames: np.ndarray, source_bytes: int, work: Path, windows: int
+) -> dict[str, Any]:
+    """Candidates over the whole stream, auto's choice and its store, window reads."""
+    raw = frames.nbytes
+    windows = max(5, min(windows, int(3e7 // frames[0].nbytes)))  # big frames: fewer windows
+    sizes = {k: encoded_bytes(enc, n, frames) for k, (enc, n) in real_candidates().items()}
+    out = work / f"real-{label.replace('/', '_')}.zarr"
+    with StoreWriter(out, "imported", force=True) as w:
+        w.write_episode({"cam_image": frames, "action": np.zeros((len(frames), 1), np.float32)})
+        w.commit(schema.provenance(params={}, source={}))
+    store = Store(out)
+    rec = store.attrs["storage"]["data/cam_image"]
+    stored = du(out / "data" / "cam_image")
+    layout = schema.layout_for(frames.shape[1:], frames.dtype, rec["chunk_rows"])
+    plain = uncompressed_like(work / "plain.zarr", frames, layout.chunk_rows, layout.shard_rows)
+    arr = store.array("cam_image")
+    assert np.array_equal(np.asarray(arr[:]), frames), label  # lossless, exactly
+    rounds: dict[str, list[float]] = {"auto": [], "plain": []}
+    for _ in range(5):  # alternating, the median of each: the load of a shared machine shifts
+        rounds["auto"].append(window_reads(arr, max(1, windows // 5)))
+        rounds["plain"].append(window_reads(plain, max(1, windows // 5)))
+    read_auto, read_plain = (float(np.median(rounds[k])) for k in ("auto", "plain"))
+    shutil.rmtree(work / "plain.zarr")
+    shutil.rmtree(out)
+    ref = min(source_bytes, sizes["jpegxl@1"], sizes["plain zstd-3@16"])
+    print(
+        f"[real {label}] {frames.shape[0]} frames {frames.shape[2]}x{frames.shape[1]}: raw "
+        f"{raw / 2**20:.2f} MiB, source {source_bytes / raw:.3f} of raw"
+    )
+    for k, v in sorted(sizes.items(), key=lambda kv: kv[1]):
+        print(f"[real {label}]   {k:26s} {v / raw:.4f} of raw")
+    print(
+        f"[real {label}]   auto chose {rec['auto']['chosen']} on {rec['auto']['sample_frames']} "
+        f"frames: store {stored / raw:.4f} of raw; window read {read_auto:.2f} ms "
+        f"(uncompressed, same chunking: {read_plain:.2f} ms)"
+    )
+    return {
+        "raw": raw, "source": source_bytes, "stored": stored, "ref": ref,
+        "chosen": rec["auto"]["chosen"], "read": read_auto / read_plain,
+    }  # fmt: skip
+
+
+def real_section(realdata: Path, work: Path, quick: bool, repeat: int) -> dict[str, Any]:
+    from pipeline.store import codecs
+
+    res: dict[str, Any] = {}
+    windows = 50 if quick else 300
+    h5 = realdata / "hdf5" / "robomimic_lift_image84_from_robosuite_demo.hdf5"
+    if h5.is_file():
+        with h5py.File(h5, "r") as f:
+            demos = demo_order(list(f["data"].keys()))
+            cams = [k for k in f[f"data/{demos[0]}/obs"] if k.endswith("_image")]
+            for cam in cams:
+                dss = [f[f"data/{d}/obs/{cam}"] for d in demos]
+                frames = np.concatenate([ds[()] for ds in dss])
+                src = sum(ds.id.get_storage_size() for ds in dss)
+                res[f"robomimic {cam}"] = real_camera(
+                    f"robomimic {cam}", frames, src, work, windows
+                )
+        # Import time: the real importer against a plain read plus the chosen codecs' encode.
+        chosen = {}
+        with h5py.File(h5, "r") as f:
+            for cam in cams:
+                frames = np.concatenate([f[f"data/{d}/obs/{cam}"][()] for d in demos])
+                codec = codecs.choose("imported", f"data/{cam}", frames[: codecs.SPAN_FRAMES])
+                chosen[cam] = (codec, frames)
+
+        def encode_all() -> None:
+            for codec, frames in chosen.values():
+                encoded_bytes(codec.encode, codec.chunk_rows or 1, frames)
+
+        def importer(images: ImageCodec) -> Callable[[], object]:
+            cfg = Hdf5SourceConfig(kind="hdf5", path=str(h5), storage=StorageConfig(images))
+            return lambda: import_source(cfg, work / f"rm-{images}.zarr", force=True)
+
+        plain_read(h5)
+        fns = {"read": lambda: plain_read(h5), "encode": encode_all, "import": importer("auto")}
+        fns["import lz4"] = importer("lz4")  # the importer's own costs, with the cheapest codec
+        wall, cpu = best(fns, repeat), best_cpu(fns, repeat)
+        res["robomimic import"] = {"wall": wall, "cpu": cpu}
+        for what, t in (("wall", wall), ("cpu", cpu)):
+            print(
+                f"[real robomimic] {what} time: import (auto) {t['import']:.2f} s, (lz4) "
+                f"{t['import lz4']:.2f} s; plain read {t['read']:.2f} s + chosen encode "
+                f"{t['encode']:.2f} s (one thread)"
+            )
+    for bag in sorted((realdata / "ros1").glob("*.bag")) + sorted(
+        (realdata / "ros2_mcap").glob("*.mcap")
+    ):
+        try:
+            topics = bag_frames(bag, work)
+        except Exception as exc:  # a bag this benchmark cannot read is reported, not fatal
+            print(f"[real {bag.name}] skipped: {str(exc).splitlines()[0]}")
+            continue
+        for topic, (frames, src) in topics.items():
+            label = f"{bag.name} {topic}"
+            res[label] = real_camera(label, frames, src, work, windows)
+    return res
+
+
 # -- 3. per-episode overhead ----------------------------------------------------------------------
 
 
@@ -335,12 +550,40 @@ def dvc_section(work: Path, frames: int) -> dict[str, tuple[float, float, int]]:
     return out
 
 
+def print_real(real: dict[str, Any]) -> None:
+    for label, r in real.items():
+        if label == "robomimic import":
+            for what, t in r.items():
+                ratio = t["import"] / (t["read"] + t["encode"])
+                print(
+                    f"GOAL real robomimic import / (plain read + chosen encode), {what} time "
+                    f"{ratio:.2f} (<= 1.5); with lz4 {t['import lz4'] / t['read']:.2f}x plain read"
+                )
+            continue
+        print(
+            f"RATIO real {label}: store {r['stored'] / r['raw']:.4f} of raw ({r['chosen']}); "
+            f"source {r['source'] / r['raw']:.4f}"
+        )
+        print(
+            f"GOAL real {label}: store / min(source, jpegxl, zstd-3@16) "
+            f"{r['stored'] / r['ref']:.2f} "
+            f"(<= 0.8); store / source {r['stored'] / r['source']:.2f} (<= 1); window read / "
+            f"uncompressed {r['read']:.2f} (<= 2)"
+        )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="small sizes: a smoke run")
     ap.add_argument("--repeat", type=int, default=2, help="best of this many runs (default 2)")
     ap.add_argument("--dvc-frames", type=int, default=None, help="frames of the DVC store")
     ap.add_argument("--workdir", type=Path, default=None)
+    ap.add_argument(
+        "--realdata",
+        type=Path,
+        default=Path(__file__).resolve().parents[1].parent / "shared" / "realdata",
+    )
+    ap.add_argument("--real-only", action="store_true", help="only section 5 (the real files)")
     args = ap.parse_args()
     q = args.quick
     work = Path(args.workdir or tempfile.mkdtemp(prefix="s2-storage-"))
@@ -348,6 +591,10 @@ def main() -> None:
     os.environ.setdefault("S2_CACHE_DIR", str(work / "digests"))
     try:
         t0 = time.perf_counter()
+        real = real_section(args.realdata, work, q, args.repeat) if args.realdata.is_dir() else {}
+        if args.real_only:
+            print_real(real)
+            return
         scene = scene_demos(4 if q else 16, 50)
         wide = wide_demos(2 if q else 6, 30)
         print(f"drew the frames in {time.perf_counter() - t0:.0f} s")
@@ -388,6 +635,7 @@ def main() -> None:
               f"{per_episode['read']:.2f} ms)")  # fmt: skip
         for c, (push, pull, size) in transfers.items():
             print(f"RATIO dvc {c}: push+pull {push + pull:.2f} s, {size / 2**20:.0f} MiB")
+        print_real(real)
     finally:
         if args.workdir is None:
             shutil.rmtree(work, ignore_errors=True)

@@ -87,6 +87,7 @@ class PreviewSource:
             raise StoreError(f"{path}: names no camera to preview")
         if camera is not None and camera not in cams:
             raise ConfigError(f"--camera {camera!r}: {path} has {', '.join(cams)}")
+        self.cameras = cams
         self.camera = camera or cams[0]
         self.notes = []
         if self.store.attrs.get("prompt"):

@@ -43,7 +43,8 @@ ATTR_CAMERAS = "cameras"  # the camera keys (imported) or the cameras a derived 
 ATTR_SMOKE = "smoke_models"  # True when any model behind the store was a tiny random one
 ATTR_GENERATION = "generation"  # a token of what the store holds (StoreWriter._generation)
 ATTR_FILES = "files"  # relative path -> [bytes, crc32c]: every file the commit wrote
-ATTR_STORAGE = "storage"  # array -> {"codec", "lossy", "chunk_rows"}: how the writer stored it
+# array -> {"codec", "lossy", "chunk_rows"[, "auto": what `images: auto` measured]}
+ATTR_STORAGE = "storage"  # how the writer stored each array
 ATTR_LOWDIM = "lowdim"  # imported and dataset stores: the low-dim arrays under data/
 ATTR_MAPS = "maps"  # imported stores: the per-frame maps under data/ (a simulator's depth, ...)
 

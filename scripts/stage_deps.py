@@ -197,7 +197,10 @@ def _code_roots() -> frozenset[str]:
     return frozenset(
         p.name
         for p in REPO.iterdir()
-        if p.is_dir() and p.name not in skip and next(p.rglob("*.py"), None) is not None
+        if p.is_dir()
+        and p.name not in skip
+        and not p.name.startswith(".venv")  # .venv-zarr2, .venv-robomimic (export_envs.sh)
+        and next(p.rglob("*.py"), None) is not None
     )
 
 

@@ -49,6 +49,31 @@ def pytest_configure(config: pytest.Config) -> None:
     config.add_cleanup(lambda: shutil.rmtree(folder, ignore_errors=True))
 
 
+LAST = ("tests/execution/test_no_shared_disk.py",)  # leaves its driver so that later tests'
+# caplog hears nothing (found, not yet understood: see the session note on #22); run it last
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    items.sort(key=lambda item: item.nodeid.startswith(LAST))  # stable: the rest keep order
+
+
+@pytest.fixture(autouse=True)
+def _logging_as_it_was() -> Iterator[None]:
+    """Each test leaves the loggers as it found them (levels, disabled, propagate, handlers):
+    a Ray driver or a command run in-process changes them, and a later test that reads its
+    warnings from `caplog` would hear nothing."""
+    import logging
+
+    names = [None, *logging.root.manager.loggerDict]
+    loggers = [logging.getLogger(n) for n in names]
+    saved = [(lg, lg.level, lg.disabled, lg.propagate, list(lg.handlers)) for lg in loggers]
+    yield
+    for lg, level, disabled, propagate, handlers in saved:
+        lg.setLevel(level)
+        lg.disabled, lg.propagate = disabled, propagate
+        lg.handlers[:] = handlers
+
+
 @pytest.fixture(autouse=True)
 def _private_digest_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Imports cache file digests (pipeline.sources.digest): keep each test's cache its own."""

@@ -207,3 +207,53 @@ def ray_autoscaler(groups: list[dict[str, Any]] | None) -> dict[str, Any]:
             group.resources[name] = int(value)
     _internal_kv_put(key, config.SerializeToString(), overwrite=True, namespace=namespace)
     return {"published": True}
+
+
+def export_matches(dataset: str, out: str, fmt: str) -> dict[str, Any]:
+    """An export of `dataset` (read with plain zarr, its RGB from the imported store it names)
+    against the export read with zarr (format 2) or h5py: every array equal."""
+    import h5py
+    import zarr
+
+    ds = zarr.open_group(dataset, mode="r")
+    cams = list(ds.attrs["cameras"])
+    ends = ds["meta/episode_ends"][:]
+    vectors = [k for k, a in ds["data"].arrays() if a.ndim <= 2]
+    want: dict[str, np.ndarray] = {k: ds[f"data/{k}"][:] for k in vectors}
+    rgb = Path(dataset).parent / Path(ds.attrs["inputs"]["imported"]["path"]).name
+    for cam in cams:
+        base = cam.removesuffix("_image")
+        want[f"{base}_spatial_semantic"] = ds[f"data/{base}_spatial_semantic"][:]
+        if (rgb / "zarr.json").is_file():
+            want[cam] = zarr.open_group(rgb, mode="r")[f"data/{cam}"][:]
+    got: dict[str, np.ndarray] = {}
+    if fmt == "diffusion-policy":
+        root = zarr.open_group(out, mode="r", zarr_format=2)
+        got = {k: a[:] for k, a in root["data"].arrays()}
+        for cam in cams:
+            key = f"{cam.removesuffix('_image')}_spatial_semantic"
+            got[key] = np.moveaxis(got[key], -1, 1)
+        if not np.array_equal(root["meta/episode_ends"][:], ends):
+            return {"equal": False, "why": "episode_ends differ"}
+    else:
+        with h5py.File(out, "r") as f:
+            demos = sorted(f["data"], key=lambda n: int(n.split("_")[1]))
+            parts: dict[str, list[np.ndarray]] = {}
+            for name in demos:
+                demo = f["data"][name]
+                for key in demo["obs"]:
+                    parts.setdefault(key, []).append(demo["obs"][key][()])
+                parts.setdefault("action", []).append(demo["actions"][()])
+        got = {k: np.concatenate(v) for k, v in parts.items()}
+        for cam in cams:
+            base = cam.removesuffix("_image")
+            mask, depth = got.pop(f"{base}_mask"), got.pop(f"{base}_depth")
+            got[f"{base}_spatial_semantic"] = np.concatenate([mask, depth], -1).transpose(
+                0, 3, 1, 2
+            )
+    if sorted(got) != sorted(want):
+        return {"equal": False, "why": f"keys {sorted(got)} != {sorted(want)}"}
+    for key, value in want.items():
+        if value.dtype != got[key].dtype or not np.array_equal(value, got[key], equal_nan=True):
+            return {"equal": False, "why": f"{key} differs"}
+    return {"equal": True, "why": ""}

@@ -32,6 +32,23 @@ def free_port() -> int:
 
 
 LOCAL_ONLY = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+HIDE = 'mount -t tmpfs s2-hidden "$0" && exec "$@"'  # sh -c HIDE FOLDER COMMAND...
+
+
+def can_hide() -> bool:
+    """Whether this process may give a command a mount namespace (root, or CAP_SYS_ADMIN)."""
+    probe = tempfile.mkdtemp(prefix="s2hide")
+    try:
+        res = subprocess.run(
+            ["unshare", "--mount", "--propagation", "private", "sh", "-c", HIDE, probe, "true"],
+            capture_output=True,
+            timeout=30,
+        )
+        return res.returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    finally:
+        shutil.rmtree(probe, ignore_errors=True)
 
 
 class RayCluster:
@@ -66,22 +83,31 @@ class RayCluster:
         """What a driver (an `s2` command, a stage) needs in its environment to use this cluster."""
         return {"RAY_ADDRESS": self.address, **(LOCAL_ONLY if self.local_only else {})}
 
-    def _start(self, *args: str) -> None:
+    def _start(self, *args: str, hide: Path | None = None) -> None:
         ray = Path(sys.executable).parent / "ray"
         env = dict(
             os.environ, RAY_USAGE_STATS_ENABLED="0", **(LOCAL_ONLY if self.local_only else {})
         )
         env.pop("RAY_ADDRESS", None)
+        # The node's daemons (and so its workers) in a mount namespace of their own, an empty
+        # tmpfs over `hide`: a node that does not have the driver's disk there.
+        wrap = (
+            ["unshare", "--mount", "--propagation", "private", "sh", "-c", HIDE, str(hide)]
+            if hide is not None
+            else []
+        )
         res = subprocess.run(
-            [str(ray), "start", *args], capture_output=True, text=True, env=env, timeout=120
+            [*wrap, str(ray), "start", *args], capture_output=True, text=True, env=env, timeout=120
         )
         if res.returncode != 0:
             self.stop()
             raise RuntimeError(f"ray start {' '.join(args)} failed:\n{res.stdout}\n{res.stderr}")
 
-    def add_node(self, cpus: int = 1, gpus: float | None = None) -> None:
+    def add_node(self, cpus: int = 1, gpus: float | None = None, hide: Path | None = None) -> None:
         """One more raylet joining the head: a cluster of several nodes on one machine. `gpus`
-        are logical (Ray schedules on the number given; no device needs to be there)."""
+        are logical (Ray schedules on the number given; no device needs to be there). `hide`:
+        a folder this node and its workers see empty (`can_hide`), as a node without the
+        driver's disk would."""
         if self.local_only:
             raise ValueError("a local_only cluster is a single node (Ray refuses a second one)")
         before = self.nodes()
@@ -91,6 +117,7 @@ class RayCluster:
             f"--num-cpus={cpus}",
             *([f"--num-gpus={gpus:g}"] if gpus is not None else []),
             "--disable-usage-stats",
+            hide=hide,
         )
         deadline = time.time() + 60
         while time.time() < deadline and self.nodes() <= before:

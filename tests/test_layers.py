@@ -18,18 +18,19 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
               "pipeline/interrupts.py", "pipeline/prompt.py", "pipeline/process.py")),
     ("config", ("pipeline/config/",)),
     ("store", ("pipeline/store/",)),
-    ("sources, samples, features", ("pipeline/sources/", "pipeline/samples/",
-                                    "pipeline/features/")),
+    ("sources, samples, features, exports", ("pipeline/sources/", "pipeline/samples/",
+                                             "pipeline/features/", "pipeline/exports/")),
     ("execution", ("pipeline/execution/",)),
     ("stages", ("pipeline/stages/",)),
-    ("front", ("pipeline/preview.py", "pipeline/cli/")),
+    ("front", ("pipeline/preview.py", "pipeline/view.py", "pipeline/cli/")),
     ("trainer", ("trainer/",)),
 ]  # fmt: skip
 # Libraries one part of the code owns (DESIGN.md): nobody else imports them.
 OWNERS = {
     "ray": ("pipeline/execution/ray_executor.py",),
-    "h5py": ("pipeline/sources/", "pipeline/samples/"),
+    "h5py": ("pipeline/sources/", "pipeline/samples/", "pipeline/exports/"),
     "rosbags": ("pipeline/sources/", "pipeline/samples/"),
+    "rerun": ("pipeline/view.py",),
 }
 
 

@@ -24,6 +24,7 @@ sources:
   rice: {kind: hdf5, path: data/raw/rice.hdf5, cameras: [robot0_eye_in_hand_image]}
 variants: {}
 experiments: {}
+exports: {}
 """
 
 

@@ -21,10 +21,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 from tqdm import tqdm
 
-from pipeline.execution.threads import ThreadGovernor
+from pipeline.execution.threads import governed
 from pipeline.store import Store
 from pipeline.store.reader import check_recorded
 from trainer.checkpoint import checkpoint_path, load_checkpoint
@@ -64,9 +63,7 @@ def evaluate_set(
     policy.reset(seed)
     sq, sq_units = [], []
     bar = tqdm(total=len(rows), desc=desc, unit="window", disable=not progress)
-    before = torch.get_num_threads()
-    governor = ThreadGovernor(before, fixed=threads)
-    try:
+    with governed(threads) as governor, bar:
         for start in range(0, len(rows), BATCH):
             batch = windows.batch(rows[start : start + BATCH])
             with governor.step(len(batch.action)):
@@ -76,9 +73,6 @@ def evaluate_set(
             inverse = policy.normalizer.action.inverse
             sq_units.append(((inverse(pred) - inverse(true)) ** 2).numpy())
             bar.update(len(batch.action))
-    finally:
-        torch.set_num_threads(before)
-        bar.close()
     err, err_units = np.concatenate(sq), np.concatenate(sq_units)  # (W, steps, A)
     metrics = {
         "mse": float(err.mean()),

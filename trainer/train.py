@@ -29,7 +29,7 @@ from tqdm import tqdm
 from pipeline.config import ExperimentConfig, check_experiment, to_dict
 from pipeline.config.experiments import WHERE
 from pipeline.errors import ConfigError
-from pipeline.execution.threads import ThreadGovernor
+from pipeline.execution.threads import governed
 from pipeline.features.models.loading import resolve_device
 from trainer.checkpoint import FILENAME, CheckpointError, load_checkpoint, save_checkpoint
 from trainer.data import ExperimentData
@@ -184,11 +184,8 @@ class Trainer:
         every = max(1, cfg.steps // LOG_POINTS)
         losses: list[float] = []
         self.net.train()
-        # The caller's count is the most it may use (a test or OMP_NUM_THREADS=1 keeps 1).
-        before = torch.get_num_threads()
-        governor = ThreadGovernor(before, fixed=cfg.threads)
         bar = tqdm(total=stop, initial=self.step, desc=f"train {self.name}", disable=not progress)
-        try:
+        with governed(cfg.threads) as governor, bar:
             while self.step < stop:
                 with governor.step():
                     losses.append(self.train_step())
@@ -203,9 +200,6 @@ class Trainer:
                     losses = []
                 if self.step % SAVE_EVERY == 0 and self.step < stop:
                     save_checkpoint(self.state(), out / FILENAME)
-        finally:
-            torch.set_num_threads(before)
-            bar.close()
         log.debug("train %s: torch threads %s", self.name, governor.describe())
         save_checkpoint(self.state(), out / FILENAME)
 

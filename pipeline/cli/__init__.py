@@ -13,11 +13,11 @@ import logging
 from collections.abc import Sequence
 
 from pipeline import __version__, interrupts
-from pipeline.cli import bags, check, core, models, stages
+from pipeline.cli import bags, check, core, export, lerobot, models, stages
 from pipeline.cli.options import Groups
 from pipeline.process import prepare_process
 
-GROUPS = (core, bags, models, stages, check)
+GROUPS = (core, bags, lerobot, models, stages, check, export)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline import schema
 from pipeline.cli.options import FORCE_HELP, Groups, add_storage_options, storage_options
 from pipeline.config import Hdf5SourceConfig, parse_section
 from pipeline.samples.instances import INSTANCES, TRAINING_INSTANCES, UNSEEN_INSTANCES
@@ -183,6 +184,29 @@ def describe(path: Path) -> dict[str, Any]:
     }
 
 
+def storage_lines(storage: Any, cameras: list[str]) -> list[str]:
+    """How each camera array is stored, and for `images: auto` what it measured: the sizes of
+    the candidates on the sample, smallest first (the store's `storage` attribute)."""
+    lines = []
+    for name, rec in (storage or {}).items() if isinstance(storage, dict) else ():
+        camera = name.removeprefix(f"{schema.DATA}/") in cameras
+        if not isinstance(rec, dict) or not (camera or "auto" in rec):
+            continue  # low-dim arrays and maps: Blosc lz4 always
+        how = "lossy" if rec.get("lossy") else "lossless"
+        line = f"storage {name}: {rec.get('codec')}, {rec.get('chunk_rows')} frames a chunk, {how}"
+        auto = rec.get("auto")
+        if isinstance(auto, dict) and isinstance(auto.get("candidates"), dict):
+            raw = auto.get("sample_raw_bytes") or 0
+            sizes = sorted(auto["candidates"].items(), key=lambda kv: kv[1])
+            shown = ", ".join(f"{k} {v / raw:.3f}" if raw else f"{k} {v} B" for k, v in sizes)
+            line += (
+                f"; auto chose {auto.get('chosen')} on {auto.get('sample_frames')} sample "
+                f"frames (size / raw: {shown})"
+            )
+        lines.append(line)
+    return lines
+
+
 def _cmd_inspect(args: argparse.Namespace) -> int:
     from pipeline.store import Store
 
@@ -207,6 +231,9 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
             f"  {name:<{width}}  {tuple(a['shape'])!s:<22} {a['dtype']:<8} "
             f"chunks {tuple(a['chunks'])}{shards}"
         )
+    attrs = info["attributes"]
+    for line in storage_lines(attrs.get("storage"), attrs.get("cameras") or []):
+        print(f"  {line}")
     if "verified_bytes" in info:
         print(f"  verified: every chunk reads ({info['verified_bytes']} bytes)")
     print("  attributes (--json for all of them):")

@@ -20,7 +20,8 @@ def add_storage_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--images",
         choices=typing.get_args(ImageCodec),
-        help="how camera frames are stored: jpegxl (default, lossless), zstd or lz4 (lossless), "
+        help="how camera frames are stored: auto (default: the smallest lossless candidate on "
+        "the source's first frames), jpegxl, delta-zstd, zstd, lz4, h264-lossless (lossless), "
         "h264 (lossy, camera frames only)",
     )
     p.add_argument("--crf", type=int, help="h264 quality, 0 (lossless) .. 51 (default 14)")

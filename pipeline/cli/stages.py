@@ -1,4 +1,5 @@
-"""`s2 depth|segment|assemble`, `s2 variant add|list`, `s2 preview`: the variant pipeline by hand.
+"""`s2 depth|segment|assemble`, `s2 variant add|list`, `s2 preview|view`: the variant pipeline by
+hand.
 
 The three build commands call the same library functions as the depth@, segment@ and assemble@
 DVC stages, with the same sections of params.yaml (`--params`); an option given on the command
@@ -65,6 +66,8 @@ def register(groups: Groups) -> None:
     _add_assemble(groups)
     _add_variant(groups)
     _add_preview(groups)
+    _add_view(groups)
+    _add_cache(groups)
 
 
 def _add_depth(groups: Groups) -> None:
@@ -101,6 +104,8 @@ def _add_segment(groups: Groups) -> None:
     )
     p.add_argument("--box-threshold", type=float, help="override segment.box_threshold")
     p.add_argument("--text-threshold", type=float, help="override segment.text_threshold")
+    p.add_argument("--mode", help="override segment.mode: frame or track")
+    p.add_argument("--redetect-every", type=int, help="override segment.redetect_every")
     _method(p, "segment")
     _common(p)
     p.set_defaults(func=_cmd_segment)
@@ -160,6 +165,46 @@ def _add_variant(groups: Groups) -> None:
     ls.set_defaults(func=_cmd_variant_list)
 
 
+def _add_cache(groups: Groups) -> None:
+    c = groups["top"].add_parser(
+        "cache",
+        help="share the per-episode feature cache through the DVC remote",
+        description="The feature cache (cache.dir) to and from a cache/ prefix of the DVC "
+        "project's remote, through DVC's own filesystem (the remote's credentials and "
+        "endpointurl serve both): only the entries missing on the other side are copied, each "
+        "checked by its sha256 first; a damaged one is refused and said in one line. Run in "
+        "the DVC project (docs/sharing.md).",
+    )
+    sub = c.add_subparsers(dest="kind", required=True, metavar="ACTION")
+    for name, helptext in [
+        ("push", "send the entries the remote lacks"),
+        ("pull", "fetch the entries this cache lacks"),
+        ("prune", "remove local entries no depth@ / segment@ stage names now"),
+    ]:
+        p = sub.add_parser(name, help=helptext, description=helptext)
+        p.add_argument("--params", type=Path, default=Path("params.yaml"))
+        if name != "prune":
+            p.add_argument("--remote", help="a DVC remote's name (default: the project's)")
+        p.set_defaults(func=_cmd_cache)
+
+
+def _cmd_cache(args: argparse.Namespace) -> int:
+    from pipeline.stages import cache_sync
+
+    params = config.load_params(args.params)
+    project = args.params.resolve().parent
+    if args.kind == "prune":
+        removed, kept = cache_sync.prune(params, project)
+        print(f"removed {removed} feature cache entries no stage names, kept {kept}")
+        return 0
+    remote = cache_sync.open_remote(project, args.remote)
+    with contextlib.chdir(project):  # a relative cache.dir is the project's
+        sync = cache_sync.push if args.kind == "push" else cache_sync.pull
+        report = sync(params, remote)
+    print(report.summary())
+    return 0
+
+
 def _add_preview(groups: Groups) -> None:
     top = groups["top"]
     p = top.add_parser(
@@ -183,6 +228,34 @@ def _add_preview(groups: Groups) -> None:
     )
     p.add_argument("--force", action="store_true", help=PICTURE_FORCE_HELP)
     p.set_defaults(func=_cmd_preview)
+
+
+def _add_view(groups: Groups) -> None:
+    top = groups["top"]
+    p = top.add_parser(
+        "view",
+        help="one episode in Rerun: RGB, mask, depth, detections, state and actions over time",
+        description="Show one episode of STORE in the Rerun viewer (rerun-sdk: pip install "
+        "'s2-pipeline[view]'), laid out as LeRobot's dataset visualiser: an image entity per "
+        "camera and channel, the detections' boxes and labels over the RGB, one scalar per "
+        "state/action dimension, on frame_index and timestamp timelines. STORE is an imported "
+        "store, a mask or depth store, or a dataset (RGB and vectors from the stores its "
+        "provenance names). --save writes a .rrd recording instead of starting the viewer.",
+    )
+    p.add_argument("store", type=Path)
+    p.add_argument("--episode", type=int, default=0, help="episode to show (default 0)")
+    p.add_argument("--save", type=Path, metavar="OUT.rrd", help="write a recording, no viewer")
+    p.add_argument("--fps", type=float, default=10.0, help="timestamp = frame / fps (default 10)")
+    p.add_argument("--camera", metavar="KEY", help="show only this camera (default: all)")
+    p.add_argument(
+        "--imported",
+        type=Path,
+        help="the imported store with the RGB frames, when not where the store's provenance says",
+    )
+    p.add_argument(
+        "--force", action="store_true", help="replace OUT.rrd if it is a Rerun recording"
+    )
+    p.set_defaults(func=_cmd_view)
 
 
 def _params(args: argparse.Namespace) -> Params:
@@ -222,6 +295,8 @@ def _cmd_segment(args: argparse.Namespace) -> int:
         for k, v in (
             ("box_threshold", args.box_threshold),
             ("text_threshold", args.text_threshold),
+            ("mode", args.mode),
+            ("redetect_every", args.redetect_every),
             ("method", args.method),
         )
         if v is not None
@@ -338,5 +413,24 @@ def _cmd_preview(args: argparse.Namespace) -> int:
         indices = write_png(source, args.out, args.frames, force=args.force)
         print(f"wrote {args.out} ({len(indices)} frames of {source.camera})")
     if source.rgb_store is None:
+        print("note: no RGB (the imported store was not found; pass --imported PATH)")
+    return 0
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    from pipeline import view
+
+    if not args.fps > 0:
+        raise config.ConfigError(f"--fps is {args.fps}; it must be above 0")
+    view.rerun()  # refuse before reading anything when rerun-sdk is missing
+    source = view.ViewSource(args.store, args.camera, args.imported)
+    if args.save is not None:
+        s = view.save(source, args.save, args.episode, args.fps, force=args.force)
+        what = f"wrote {args.save}"
+    else:
+        s = view.spawn(source, args.episode, args.fps)
+        what = "sent to the Rerun viewer"
+    print(f"{what} (episode {s.episode}, {s.frames} frames, {len(s.entities)} entities)")
+    if all(src.rgb_store is None for src in source.sources):
         print("note: no RGB (the imported store was not found; pass --imported PATH)")
     return 0

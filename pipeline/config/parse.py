@@ -84,7 +84,12 @@ def check_cameras(cameras: list[str], have: list[str], where: str, source: str) 
             )
 
 
-_SINGULAR = {"sources": "source", "variants": "variant", "experiments": "experiment"}
+_SINGULAR = {
+    "sources": "source",
+    "variants": "variant",
+    "experiments": "experiment",
+    "exports": "export",
+}
 
 
 def _type_name(tp: Any) -> str:
@@ -317,6 +322,12 @@ def parse_params(data: Any, origin: str = "params.yaml") -> Params:
                     f"{origin}: experiments.{name}.{key} names {short(ref)}, which is not in "
                     "variants"
                 )
+    for name, out in params.exports.items():
+        if out.variant not in params.variants:
+            raise ConfigError(
+                f"{origin}: exports.{name}.variant names {short(out.variant)}, which is not in "
+                f"variants ({', '.join(params.variants) or 'none defined'})"
+            )
     return params
 
 

@@ -38,22 +38,26 @@ class ModelsConfig:
     dir: str | None = None
 
 
-ImageCodec = Literal["lz4", "zstd", "jpegxl", "h264"]
+ImageCodec = Literal["auto", "lz4", "zstd", "jpegxl", "delta-zstd", "h264-lossless", "h264"]
 
 
 @dataclass(frozen=True)
 class StorageConfig:
     """How an import stores its camera frames (docs/storage.md; figures in benchmarks/README.md).
 
-    `images`: `jpegxl` lossless JPEG-XL (the default: about half the raw size on camera frames);
-    `zstd` Blosc zstd with bit shuffling (lossless, opens with zarr alone); `lz4` Blosc lz4
-    (lossless, fastest, barely compresses noisy frames); `h264` H.264 in RGB at `crf`, lossy, for
-    camera frames only: masks, depth, low-dim and actions are always stored losslessly.
-    `chunk_frames`: frames per chunk (null: the layout's rule; h264 codes each chunk as one
+    `images`: `auto` (the default) measures the lossless candidates on the source's first frames
+    and keeps the smallest (pipeline.store.codecs `choose`); `jpegxl` lossless JPEG-XL, one
+    frame a chunk (smallest on single photos); `delta-zstd` each frame minus the previous one,
+    zstd over 32-frame chunks (smallest on most recordings); `zstd` Blosc zstd with bit
+    shuffling (lossless, opens with zarr alone); `lz4` Blosc lz4 (lossless, fastest, barely
+    compresses noisy frames); `h264-lossless` libx264 at qp 0 (lossless, smallest on some
+    cameras, ~10x slower window reads); `h264` H.264 in RGB at `crf`, lossy, for camera frames
+    only: masks, depth, low-dim and actions are always stored losslessly.
+    `chunk_frames`: frames per chunk (null: the codec's rule; h264 codes each chunk as one
     group of pictures).
     """
 
-    images: ImageCodec = "jpegxl"
+    images: ImageCodec = "auto"
     crf: int = field(default=14, metadata={"range": (0, 51)})  # h264: 0 lossless .. 51 worst
     chunk_frames: int | None = field(default=None, metadata={"range": (1, 1024)})
 
@@ -109,7 +113,18 @@ class BagSourceConfig:
     storage: StorageConfig = StorageConfig()  # how the camera frames are stored
 
 
-SourceConfig = Hdf5SourceConfig | BagSourceConfig
+@dataclass(frozen=True)
+class LerobotSourceConfig:
+    """A local LeRobot v3.0 dataset folder (meta/info.json, data/, videos/)."""
+
+    kind: Literal["lerobot"]
+    path: str
+    cameras: list[str] | None = None  # feature keys; None: every RGB video or image feature
+    on_nonfinite: Literal["fail", "keep"] = "fail"  # NaN / inf in a state or action
+    storage: StorageConfig = StorageConfig()  # how the camera frames are stored
+
+
+SourceConfig = Hdf5SourceConfig | BagSourceConfig | LerobotSourceConfig
 
 
 FeatureMethod = Literal["models", "ground_truth"]
@@ -145,6 +160,11 @@ class SegmentConfig:
     `method: ground_truth` takes the prompt classes' pixels from the source's own segmentation
     (a simulator's `<camera>_segmentation_<kind>`, see `pipeline.features.ground_truth`) instead of
     running the models; the thresholds and `fuse_mode` then do not apply.
+    `mode: frame` detects and segments every frame; `mode: track` detects on each episode's
+    first frame and every `redetect_every` frames (and on the frame after the tracked masks
+    fell below `pipeline.features.tracking.REDETECT_AREA_FRACTION` of their area at the last
+    detection) and propagates the masks in between with SAM2's video model
+    (`pipeline.features.tracking`); same store layout, work items of whole episodes.
     """
 
     method: FeatureMethod = "models"
@@ -159,6 +179,9 @@ class SegmentConfig:
     detector_size: int | None = field(default=None, metadata={"range": (32, 4096)})
     batch_size: int = field(default=8, metadata={"range": (1, 1024)})
     device: str = "auto"  # auto: CUDA when present, else CPU; or cpu, cuda, cuda:1, ...
+    # frame, by measurement: benchmarks/tracking.py, track 1.41x frame's frames/s on a CPU
+    mode: Literal["frame", "track"] = "frame"
+    redetect_every: int = field(default=10, metadata={"range": (1, 100000)})  # frames, track
 
 
 @dataclass(frozen=True)
@@ -184,6 +207,11 @@ class RayConfig:
     before submitting; the actors must start (an autoscaler's new node included, their model
     loaded) within `start_timeout_s` seconds (`pipeline.execution.resources`).
     Episodes are cut into tasks of at most `frames_per_task` frames, which bounds memory.
+    `frames_from`: where an actor's frames come from: `store`, it reads them from the input
+    store's path; `driver`, the driver reads them and ships them through Ray's object store
+    (nodes without the driver's disk), at most two items per actor in flight; `auto`, `store`
+    when every node that can hold an actor reads the same store at that path (a probe per
+    node), else `driver` (docs/ray.md, "A cluster without a shared disk").
     `enabled: false` runs the models in the stage's own process instead (no Ray start-up: small
     jobs, laptops, tests); the stores are the same bytes either way (same batches, same
     thread rule: `pipeline.execution.threads.model_threads`).
@@ -197,6 +225,7 @@ class RayConfig:
     memory_gib_per_actor: float = field(default=0.0, metadata={"range": (0.0, 65536.0)})
     threads_per_actor: int | None = field(default=1, metadata={"range": (1, 1024)})
     frames_per_task: int = field(default=64, metadata={"range": (1, 100000)})
+    frames_from: Literal["auto", "store", "driver"] = "auto"
     start_timeout_s: float = field(default=600.0, metadata={"range": (1.0, 86400.0)})
 
 
@@ -243,6 +272,21 @@ class CacheConfig:
     dir: str | None = None
 
 
+ExportFormat = Literal["diffusion-policy", "robomimic", "lerobot"]  # `s2 export --to`
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    """export@<name>: a variant's dataset in another trainer's layout (docs/formats.md), written
+    to data/exports/<name>. `rgb`: carry the camera frames of the variant's imported store.
+    `fps` (lerobot only, as `s2 export --fps`): the frame rate where the source records none."""
+
+    variant: str
+    to: ExportFormat
+    rgb: bool = True
+    fps: float | None = None
+
+
 @dataclass(frozen=True)
 class Params:
     """The whole file: every section, each with its defaults when left out."""
@@ -255,3 +299,4 @@ class Params:
     ray: RayConfig = RayConfig()
     cache: CacheConfig = CacheConfig()
     experiments: dict[str, ExperimentConfig] = field(default_factory=dict)
+    exports: dict[str, ExportConfig] = field(default_factory=dict)

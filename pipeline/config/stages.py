@@ -14,6 +14,7 @@ from pipeline.config.parse import short
 from pipeline.config.sections import (
     CacheConfig,
     DepthConfig,
+    ExportConfig,
     ModelsConfig,
     Params,
     RayConfig,
@@ -92,3 +93,11 @@ def source_stage(params: Params, source: str, origin: str = "params.yaml") -> So
         known = ", ".join(params.sources) or "none defined"
         raise ConfigError(f"{origin}: no source {short(source)} under sources (known: {known})")
     return params.sources[source]
+
+
+def export_stage(params: Params, name: str, origin: str = "params.yaml") -> ExportConfig:
+    """export@<name>: the export's section (its variant checked to exist at parse)."""
+    if name not in params.exports:
+        known = ", ".join(params.exports) or "none defined"
+        raise ConfigError(f"{origin}: no export {short(name)} under exports (known: {known})")
+    return params.exports[name]

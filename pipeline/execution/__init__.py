@@ -6,12 +6,25 @@ models. `ray_executor` is the only module of the project that imports Ray.
 
 from pipeline.execution.executors import LocalExecutor, executor_for
 from pipeline.execution.threads import model_threads, torch_threads
-from pipeline.execution.work import Executor, Result, Task, WorkItem, plan_items, run_tasks
+from pipeline.execution.work import (
+    Executor,
+    FrameReader,
+    Frames,
+    Result,
+    Run,
+    Task,
+    WorkItem,
+    plan_items,
+    run_tasks,
+)
 
 __all__ = [
     "Executor",
+    "FrameReader",
+    "Frames",
     "LocalExecutor",
     "Result",
+    "Run",
     "Task",
     "WorkItem",
     "executor_for",

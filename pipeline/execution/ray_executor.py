@@ -14,9 +14,18 @@ and refused with the figures when no node can hold it (`resources.plan_actors`: 
 it for ever); the actors then have `ray.start_timeout_s` to start (Ray Data's
 `wait_for_min_actors_s`), an autoscaler's new node included.
 
+Where the actors' frames come from is `ray.frames_from`: each actor reads them from the input
+store's path (`store`: nothing but results travels), or, for nodes that cannot see that path
+(a laptop driving a KubeRay cluster, cloud nodes), the driver reads each item's frames, puts
+them in Ray's object store and hands them to an actor of a pool of its own (`driver`: at most
+two items per actor in flight, results taken in item order, so memory stays flat); `auto`
+probes every node that can hold an actor for the store (its content id at that path) and
+reads from the store when all of them see it.
+
 A worker that dies (a node lost, an out-of-memory kill) is restarted and its item retried:
-Ray Data's actor pools do both by default. Tests inject such a death with S2_FAULT_KILL_ITEM=K
-and S2_FAULT_DIR=D: the actor that takes item K first exits hard, once (a marker in D).
+Ray Data's actor pools do both by default, and the driver's pool asks Ray for both. Tests
+inject such a death with S2_FAULT_KILL_ITEM=K and S2_FAULT_DIR=D: the actor that takes item K
+first exits hard, once (a marker in D).
 """
 
 from __future__ import annotations
@@ -26,7 +35,7 @@ import logging
 import math
 import os
 import re
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -42,11 +51,12 @@ from pipeline.execution.resources import (
     Plan,
     RayError,
     Request,
+    capacity,
     plan_actors,
     start_timeout,
 )
 from pipeline.execution.threads import model_threads
-from pipeline.execution.work import Result, Task, WorkItem
+from pipeline.execution.work import FrameReader, Frames, Result, Task, WorkItem
 from pipeline.process import openmp_env
 
 log = logging.getLogger(__name__)
@@ -87,6 +97,36 @@ class _Actor:
         _maybe_fail(index)
         result = self.run(self.items[index])
         return {"index": np.array([index]), **{k: v[None] for k, v in result.items()}}
+
+
+class _Shipped:
+    """The driver's pool's actor: one model, called with an item and the frames shipped to it."""
+
+    def __init__(self, task: Task, threads: int | None) -> None:
+        import torch
+        import transformers
+
+        torch.set_num_threads(threads or max(1, os.cpu_count() or 1))
+        transformers.utils.logging.disable_progress_bar()
+        logging.getLogger("pipeline").setLevel(logging.ERROR)
+        self.run = task.open()
+
+    def ready(self) -> bool:
+        return True
+
+    def compute(self, index: int, item: WorkItem, frames: Frames) -> Result:
+        _maybe_fail(index)
+        return self.run(item, frames)
+
+
+def _sees(path: str, content: str | None) -> bool:
+    """Whether this node reads the store the driver means at `path` (a probe task)."""
+    from pipeline.store import Store
+
+    try:
+        return Store(path, "imported").content == content
+    except Exception:  # absent, unreadable, another store: the driver ships the frames
+        return False
 
 
 class RayExecutor:
@@ -159,6 +199,10 @@ class RayExecutor:
 
         if not items:
             return
+        plan = self.plan or self._plan()
+        if self._frames_from(task, plan) == "driver":
+            yield from self._ship(task, items, plan)
+            return
         for handler in logging.getLogger("ray.data").handlers:  # its console: plans, timings,
             if not isinstance(handler, logging.FileHandler):  # errors we report ourselves
                 handler.setLevel(logging.CRITICAL)
@@ -168,7 +212,6 @@ class RayExecutor:
         # Every actor must start within the bound (Ray Data's default waits for ever). Set
         # before the dataset is made: a dataset keeps the context it was made under.
         ctx.wait_for_min_actors_s = max(1, math.ceil(self.cfg.start_timeout_s))
-        plan = self.plan or self._plan()
         rows = ray.data.from_items(
             [{"index": i} for i in range(len(items))], override_num_blocks=len(items)
         )
@@ -206,6 +249,115 @@ class RayExecutor:
             if _timed_out(exc):
                 raise start_timeout(self.cfg, plan, _free()) from None
             raise _user_error(exc) from None
+
+    def _frames_from(self, task: Task, plan: Plan) -> str:
+        """`ray.frames_from`, `auto` resolved: `store` when every node that can hold an actor
+        reads the same store at the task's path (one probe task per node), else `driver`."""
+        if self.cfg.frames_from != "auto":
+            return self.cfg.frames_from
+        import ray
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+        here = ray.get_runtime_context().get_node_id()
+        request = Request.of(self.cfg)
+        try:
+            nodes = [
+                n["NodeID"]
+                for n in ray.nodes()
+                if n.get("Alive") and capacity(request, dict(n["Resources"]), 1)
+            ]
+        except Exception:  # a client that cannot list the nodes: nothing known, so ship
+            return "driver"
+        if not nodes or nodes == [here]:
+            return "store"  # the driver's own node (an autoscaler's new node is probed later)
+        content = FrameReader(task.store, task.cameras).content()
+        probe = ray.remote(num_cpus=0, max_retries=0)(_sees)
+        refs = [
+            probe.options(
+                scheduling_strategy=NodeAffinitySchedulingStrategy(node, soft=False)
+            ).remote(task.store, content)
+            for node in nodes
+        ]
+        try:
+            seen = ray.get(refs, timeout=max(1.0, self.cfg.start_timeout_s))
+        except Exception as exc:
+            log.debug("Ray: probing the nodes for %s failed (%s)", task.store, exc)
+            seen = [False]
+        blind = len(seen) - sum(bool(s) for s in seen)
+        if blind:
+            log.info(
+                "Ray: %d of %d node(s) cannot read %s; the driver ships the frames "
+                "(ray.frames_from)",
+                blind,
+                len(seen),
+                task.store,
+            )
+            return "driver"
+        return "store"
+
+    def _ship(self, task: Task, items: Sequence[WorkItem], plan: Plan) -> Iterator[Result]:
+        """The items on a pool of `_Shipped` actors, their frames read here and put in Ray's
+        object store: at most two items per actor in flight, results yielded in item order."""
+        import ray
+
+        n = min(plan.actors, len(items))
+        log.info(
+            "Ray: %d actor(s) (%s each), %d torch thread(s) each; frames shipped by the driver",
+            n,
+            Request.of(self.cfg).text(),
+            self.threads(),
+        )
+        remote = ray.remote(_Shipped).options(
+            **Request.of(self.cfg).ray_args(),
+            max_restarts=-1,
+            max_task_retries=-1,
+            max_concurrency=2,  # one call receives its frames while the other infers
+        )
+        actors: list[Any] = [remote.remote(task, self.threads()) for _ in range(n)]
+        read = FrameReader(task.store, task.cameras)
+        try:
+            try:
+                ready = [a.ready.remote() for a in actors]
+                _, waiting = ray.wait(ready, num_returns=n, timeout=self.cfg.start_timeout_s)
+                if waiting:
+                    raise start_timeout(self.cfg, plan, _free())
+                ray.get(ready)  # a constructor's error (weights that do not load) is raised
+                yield from _ordered(actors, items, read)
+            except S2Error:
+                raise
+            except Exception as exc:
+                raise _user_error(exc) from None
+        finally:
+            for actor in actors:
+                ray.kill(actor)
+
+
+def _ordered(
+    actors: Sequence[Any], items: Sequence[WorkItem], read: FrameReader
+) -> Iterator[Result]:
+    """Submit item after item to the least busy actor (at most 2 calls each), their frames
+    read here, and yield the results in item order: at most 2 items per actor are read and
+    not yet yielded, whatever the number of items."""
+    import ray
+
+    load = [0] * len(actors)
+    calls: dict[Any, int] = {}  # result ref -> actor
+    order: dict[int, Any] = {}  # item index -> result ref, until yielded
+    head = submitted = 0
+    while head < len(items):
+        while submitted < len(items) and submitted - head < 2 * len(actors) and min(load) < 2:
+            a = load.index(min(load))
+            frames: Mapping[str, np.ndarray] = read(items[submitted])
+            ref = actors[a].compute.remote(submitted, items[submitted], ray.put(dict(frames)))
+            calls[ref], order[submitted] = a, ref
+            load[a] += 1
+            submitted += 1
+        done, _ = ray.wait(list(calls), num_returns=1)
+        for ref in done:
+            load[calls.pop(ref)] -= 1
+        while head < submitted and order[head] not in calls:
+            yield ray.get(order.pop(head))
+            head += 1
 
 
 def check_cluster(cfg: RayConfig) -> Plan:

@@ -146,3 +146,16 @@ class ThreadGovernor:
         else:
             self.direction = -self.direction
             self.interval = min(self.interval * 2, 8 * self.probe_every)  # stable: probe less
+
+
+@contextlib.contextmanager
+def governed(fixed: int | None = None) -> Iterator[ThreadGovernor]:
+    """A `ThreadGovernor` for one loop: the caller's torch thread count is its ceiling (a test or
+    `OMP_NUM_THREADS=1` keeps 1), and that count is restored when the loop ends."""
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        yield ThreadGovernor(before, fixed=fixed)
+    finally:
+        torch.set_num_threads(before)

@@ -31,6 +31,7 @@ from pipeline.features.models.loading import (
     resolve_device,
     weights_sha256,
 )
+from pipeline.features.models.sam2_video import Sam2Video
 from pipeline.prompt import Prompt
 
 log = logging.getLogger(__name__)
@@ -38,6 +39,7 @@ PromptLike = Prompt | str | Sequence[str]  # parsed once, by `Prompt.parse`
 
 __all__ = [
     "MaskResult",
+    "MaskRows",
     "SpatialSemanticEncoder",
     "fuse_masks",
     "normalize_depth",
@@ -81,6 +83,63 @@ class MaskResult:
         return int((self.counts == 0).sum())
 
 
+class MaskRows:
+    """A `MaskResult` filled frame by frame from detections and their masks' logits: the one
+    place frame mode and track mode turn boxes and logits into the stored layout."""
+
+    def __init__(
+        self,
+        n: int,
+        hw: tuple[int, int],
+        cfg: SegmentConfig,
+        prompt: Prompt,
+        keep_box_masks: bool = False,
+    ) -> None:
+        k = cfg.max_detections
+        self.hw = (int(hw[0]), int(hw[1]))
+        self.fuse_mode = cfg.fuse_mode
+        self.classes = list(prompt.classes)
+        self.fused = np.zeros((n, *self.hw), np.float32)
+        self.per_class = (
+            np.zeros((n, len(self.classes), *self.hw), np.float32) if cfg.per_class else None
+        )
+        self.boxes = np.zeros((n, k, 4), np.float32)
+        self.scores = np.zeros((n, k), np.float32)
+        self.labels = np.full((n, k), -1, np.int16)
+        self.counts = np.zeros(n, np.int32)
+        self.phrases: list[list[str]] = [[] for _ in range(n)]
+        self.kept: list[np.ndarray] | None = [] if keep_box_masks else None
+
+    def put(self, i: int, det: Detections, logits: torch.Tensor) -> None:
+        """Frame `i`: detections `det` (at most K) and their frame-size logits (n, H, W)."""
+        m = box_masks(logits, self.fuse_mode)
+        self.fused[i] = fuse_masks(m, self.hw).cpu().numpy()
+        if self.per_class is not None:
+            lab = torch.from_numpy(det.labels).to(m.device)
+            for c in range(len(self.classes)):
+                self.per_class[i, c] = fuse_masks(m[lab == c], self.hw).cpu().numpy()
+        if self.kept is not None:
+            self.kept.append(m.cpu().numpy())
+        self.counts[i] = len(det)
+        self.boxes[i, : len(det)] = det.boxes
+        self.scores[i, : len(det)] = det.scores
+        self.labels[i, : len(det)] = det.labels
+        self.phrases[i] = det.phrases
+
+    def result(self) -> MaskResult:
+        return MaskResult(
+            self.fused,
+            self.boxes,
+            self.scores,
+            self.labels,
+            self.counts,
+            self.classes,
+            self.phrases,
+            self.per_class,
+            box_masks=self.kept,
+        )
+
+
 def box_masks(logits: torch.Tensor, mode: Literal["binary", "prob"]) -> torch.Tensor:
     """Per-box masks in [0, 1] from frame-size logits: thresholded at 0, or sigmoid."""
     return (logits > 0).float() if mode == "binary" else torch.sigmoid(logits.float())
@@ -93,7 +152,7 @@ def fuse_masks(masks: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
     return masks.max(dim=0).values
 
 
-def _as_frames(frames: np.ndarray) -> np.ndarray:
+def as_frames(frames: np.ndarray) -> np.ndarray:
     arr = np.asarray(frames)
     if arr.ndim == 3:
         arr = arr[None]
@@ -116,6 +175,7 @@ class SpatialSemanticEncoder:
         self.depth_config = depth or DepthConfig()
         self._detector: GroundingDino | None = None
         self._segmenter: Sam2 | None = None
+        self._video: Sam2Video | None = None
         self._depth: DepthAnything | None = None
         self._resolved: dict[Role, ResolvedModel] = {}
         self._hashes: dict[Role, str] = {}
@@ -153,6 +213,15 @@ class SpatialSemanticEncoder:
         return self._segmenter
 
     @property
+    def video_segmenter(self) -> Sam2Video:
+        """SAM2's video model (`segment.mode: track`), from the segmenter's own folder."""
+        if self._video is None:
+            self._video = Sam2Video(
+                self.resolved("segmenter"), resolve_device(self.segment_config.device)
+            )
+        return self._video
+
+    @property
     def depth_model(self) -> DepthAnything:
         if self._depth is None:
             self._depth = DepthAnything(
@@ -170,48 +239,23 @@ class SpatialSemanticEncoder:
         self, frames: np.ndarray, prompt: PromptLike, *, keep_box_masks: bool = False
     ) -> MaskResult:
         """Grounded-SAM2 on (N,H,W,3) uint8 frames, in batches of `segment.batch_size`."""
-        frames = _as_frames(frames)
+        frames = as_frames(frames)
         cfg = self.segment_config
         parsed = Prompt.parse(prompt)
-        classes = list(parsed.classes)
-        n, h, w = frames.shape[:3]
-        k = cfg.max_detections
-        fused = np.zeros((n, h, w), np.float32)
-        per_class = np.zeros((n, len(classes), h, w), np.float32) if cfg.per_class else None
-        boxes = np.zeros((n, k, 4), np.float32)
-        scores = np.zeros((n, k), np.float32)
-        labels = np.full((n, k), -1, np.int16)
-        counts = np.zeros(n, np.int32)
-        phrases: list[list[str]] = []
-        kept: list[np.ndarray] | None = [] if keep_box_masks else None
-        for start in range(0, n, cfg.batch_size):
+        rows = MaskRows(len(frames), frames.shape[1:3], cfg, parsed, keep_box_masks)
+        for start in range(0, len(frames), cfg.batch_size):
             batch = frames[start : start + cfg.batch_size]
             dets = self.detector.detect(
                 batch, parsed, cfg.box_threshold, cfg.text_threshold, cfg.max_detections
             )
             logits = self.segmenter.segment(batch, [d.boxes for d in dets])
             for j, (det, lg) in enumerate(zip(dets, logits, strict=True)):
-                i = start + j
-                m = box_masks(lg, cfg.fuse_mode)
-                fused[i] = fuse_masks(m, (h, w)).cpu().numpy()
-                if per_class is not None:
-                    lab = torch.from_numpy(det.labels).to(m.device)
-                    for c in range(len(classes)):
-                        per_class[i, c] = fuse_masks(m[lab == c], (h, w)).cpu().numpy()
-                if kept is not None:
-                    kept.append(m.cpu().numpy())
-                counts[i] = len(det)
-                boxes[i, : len(det)] = det.boxes
-                scores[i, : len(det)] = det.scores
-                labels[i, : len(det)] = det.labels
-                phrases.append(det.phrases)
-        return MaskResult(
-            fused, boxes, scores, labels, counts, classes, phrases, per_class, box_masks=kept
-        )
+                rows.put(start + j, det, lg)
+        return rows.result()
 
     def disparity(self, frames: np.ndarray) -> np.ndarray:
         """Raw relative disparity (N,H,W) float32 at frame size, batches of `depth.batch_size`."""
-        frames = _as_frames(frames)
+        frames = as_frames(frames)
         bs = self.depth_config.batch_size
         parts = [
             self.depth_model.predict(frames[s : s + bs]).cpu().numpy()
@@ -232,7 +276,7 @@ class SpatialSemanticEncoder:
 
     def __call__(self, frames: np.ndarray, prompt: PromptLike) -> np.ndarray:
         """z = z_f ⊕ z_d: (N, 2, H, W) float32 in [0, 1], mask channel first."""
-        frames = _as_frames(frames)
+        frames = as_frames(frames)
         return np.stack([self.masks(frames, prompt).mask, self.depth(frames)], axis=1)
 
     def observation(self, frames: np.ndarray, prompt: PromptLike) -> np.ndarray:
@@ -240,7 +284,7 @@ class SpatialSemanticEncoder:
         through the stores' quantisation (mask to 0..255, depth to float16). A deployed policy
         calls this, so it sees what it was trained on: bit for bit on the same batches and
         threads, within a float16 step otherwise (docs/DESIGN.md, "What is reproducible")."""
-        frames = _as_frames(frames)
+        frames = as_frames(frames)
         mask = stored_mask(self.masks(frames, prompt).mask)
         return spatial_semantic(mask, stored_depth(self.depth(frames)))
 

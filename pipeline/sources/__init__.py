@@ -20,6 +20,7 @@ from pipeline.config import SourceConfig
 IMPORTERS = {
     "hdf5": ("pipeline.sources.hdf5", "import_hdf5"),
     "bags": ("pipeline.sources.bags", "import_bags"),
+    "lerobot": ("pipeline.sources.lerobot", "import_lerobot"),
 }
 
 

@@ -86,10 +86,15 @@ def build_dataset(
         total=src.n_frames, desc=f"assemble {cfg.variant}", unit="frame", disable=not progress
     )
     with StoreWriter(out, "dataset", force=force, inputs=[imported, depth, mask]) as writer:
-        for i in range(src.n_episodes):
-            rows = src.episode(i, lowdim)
-            m = msk.episode(i, [schema.mask_key(c) for c in cameras])
-            d = dep.episode(i, [schema.depth_key(c) for c in cameras])
+        # Read in blocks of consecutive episodes (`Store.iter_episodes`): short episodes
+        # read one by one would cost zarr's per-read time each.
+        blocks = zip(
+            src.iter_episodes(lowdim),
+            msk.iter_episodes([schema.mask_key(c) for c in cameras]),
+            dep.iter_episodes([schema.depth_key(c) for c in cameras]),
+            strict=True,
+        )
+        for (_, rows), (_, m), (_, d) in blocks:
             episode = {
                 schema.spatial_semantic_key(cam): spatial_semantic(
                     m[schema.mask_key(cam)], d[schema.depth_key(cam)]

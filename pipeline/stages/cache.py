@@ -40,6 +40,8 @@ FEATURE_CODE = (
     "pipeline.features.models.depth",
     "pipeline.features.models.grounded_sam2",
     "pipeline.features.models.loading",
+    "pipeline.features.models.sam2_video",
+    "pipeline.features.tracking",
     "pipeline.prompt",
     "pipeline.stages.tasks",
 )
@@ -177,3 +179,12 @@ def plan(key: StageKey, store: Store, cameras: list[str], *, check: bool = True)
         elif out.cache.has(k):
             out.hits[i] = Hit(out.cache, k, frames, [])
     return out
+
+
+def to_compute(key: StageKey | None, store: Store, cameras: list[str]) -> tuple[int, int]:
+    """(episodes to compute, episodes) of a model stage on `store` now, with the key its run
+    would use: the cache's misses, from the entries' records (cheap; the status `s2 variant
+    list` shows); every episode without a key (the cache off)."""
+    if key is None:
+        return store.n_episodes, store.n_episodes
+    return len(plan(key, store, cameras, check=False).misses), store.n_episodes

@@ -94,7 +94,8 @@ def run_model_stage(
         log.warning("%s: %s", stage, SMOKE_WARNING)
     found = plan(key, imported, cameras) if key is not None and executor is None else None
     todo = found.misses if found is not None else None
-    items = plan_items(imported, ray.frames_per_task, task.batch, todo)
+    frames = None if task.whole_episodes else ray.frames_per_task
+    items = plan_items(imported, frames, task.batch, todo)
     if found is not None:
         log.info(
             "%s: %d of %d episodes to compute, %d from the feature cache (%s)",

@@ -16,7 +16,7 @@ from pipeline.execution import Executor
 from pipeline.features.encoder import SpatialSemanticEncoder
 from pipeline.features.models.loading import absolute
 from pipeline.stages import ground_truth
-from pipeline.stages.cache import StageKey, plan, stage_key
+from pipeline.stages.cache import StageKey, stage_key, to_compute
 from pipeline.stages.common import run_model_stage, select_cameras
 from pipeline.stages.report import StageReport
 from pipeline.stages.runner import Stage
@@ -83,16 +83,13 @@ def depth_key(cfg: DepthStage, encoder: SpatialSemanticEncoder) -> StageKey | No
 def pending(
     cfg: DepthStage, imported: Path, encoder: SpatialSemanticEncoder | None = None
 ) -> tuple[int, int]:
-    """(episodes to compute, episodes) of depth@ on `imported` now: the feature cache's misses
-    (the status `s2 variant list` shows); every episode when the cache is off. `encoder`: one
-    that has hashed the weights already (one hash for many stages)."""
+    """(episodes to compute, episodes) of depth@ on `imported` now (`cache.to_compute`).
+    `encoder`: one that has hashed the weights already (one hash for many stages)."""
     store = Store(imported, "imported")
-    if cfg.depth.method == "ground_truth" or not cfg.cache.enabled:
+    if cfg.depth.method == "ground_truth":
         return store.n_episodes, store.n_episodes
     key = depth_key(cfg, encoder or SpatialSemanticEncoder(cfg.models, None, cfg.depth))
-    assert key is not None
-    found = plan(key, store, select_cameras(store, None, "depth"), check=False)
-    return len(found.misses), store.n_episodes
+    return to_compute(key, store, select_cameras(store, None, "depth"))
 
 
 def _section(params: config.Params, source: str) -> DepthStage:

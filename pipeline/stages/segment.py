@@ -19,7 +19,7 @@ from pipeline.features.models.grounded_sam2 import check_detector_prompt
 from pipeline.features.models.loading import absolute
 from pipeline.prompt import Prompt
 from pipeline.stages import ground_truth
-from pipeline.stages.cache import StageKey, plan, stage_key
+from pipeline.stages.cache import StageKey, stage_key, to_compute
 from pipeline.stages.common import run_model_stage, select_cameras
 from pipeline.stages.report import StageReport
 from pipeline.stages.runner import Stage
@@ -118,19 +118,16 @@ def segment_key(
 def pending(
     cfg: SegmentStage, imported: Path, encoder: SpatialSemanticEncoder | None = None
 ) -> tuple[int, int]:
-    """(episodes to compute, episodes) of segment@ on `imported` now: the feature cache's
-    misses (the status `s2 variant list` shows); every episode when the cache is off.
+    """(episodes to compute, episodes) of segment@ on `imported` now (`cache.to_compute`).
     `encoder`: one that has hashed the weights already (one hash for many stages)."""
     store = Store(imported, "imported")
-    if cfg.segment.method == "ground_truth" or not cfg.cache.enabled:
+    if cfg.segment.method == "ground_truth":
         return store.n_episodes, store.n_episodes
     parsed = Prompt.parse(cfg.prompt, f"variants.{cfg.variant}.prompt")
     encoder = encoder or SpatialSemanticEncoder(cfg.models, cfg.segment, None)
     key = segment_key(cfg, encoder, parsed)
-    assert key is not None
     cameras = select_cameras(store, cfg.cameras, f"variants.{cfg.variant}.cameras")
-    found = plan(key, store, cameras, check=False)
-    return len(found.misses), store.n_episodes
+    return to_compute(key, store, cameras)
 
 
 STAGE = Stage("segment", "variant", config.segment_stage, build_masks, inputs=("imported",))

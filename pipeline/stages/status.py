@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline import config
-from pipeline.errors import S2Error
+from pipeline.errors import ConfigError, S2Error
 from pipeline.features.encoder import SpatialSemanticEncoder
 from pipeline.stages import depth, segment
 
@@ -68,4 +68,41 @@ def pending_episodes(params: config.Params, inputs: dict[str, Path]) -> dict[str
             out[stage] = Pending(stage, why=f"unknown ({str(exc)[:160]})")
             continue
         out[stage] = Pending(stage, todo, total)
+    return out
+
+
+def named_keys(params: config.Params, inputs: dict[str, Path]) -> dict[str, set[str]]:
+    """The feature cache keys the stages of `inputs` name now, per kind (`depth`, `mask`):
+    what `s2 cache prune` keeps. A stage whose imported store is not built is a ConfigError
+    (its keys are unknown, and pruning would drop what it is about to use)."""
+    from pipeline.prompt import Prompt
+    from pipeline.stages.cache import plan
+    from pipeline.stages.common import select_cameras
+    from pipeline.store import Store
+
+    encoder = SpatialSemanticEncoder(params.models, params.segment, params.depth)
+    out: dict[str, set[str]] = {"depth": set(), "mask": set()}
+    for stage, imported in inputs.items():
+        group, name = stage.split("@", 1)
+        if not (imported / "zarr.json").is_file():
+            raise ConfigError(
+                f"{stage}: its imported store {imported} is not built, so the keys it will use "
+                "are unknown; build it first (dvc repro) and prune then"
+            )
+        store = Store(imported, "imported")
+        if group == "depth":
+            dcfg = config.depth_stage(params)
+            if dcfg.depth.method == "ground_truth":
+                continue
+            key = depth.depth_key(dcfg, encoder)
+            cameras = select_cameras(store, None, "depth")
+        else:
+            scfg = config.segment_stage(params, name)
+            if scfg.segment.method == "ground_truth":
+                continue
+            parsed = Prompt.parse(scfg.prompt, f"variants.{scfg.variant}.prompt")
+            key = segment.segment_key(scfg, encoder, parsed)
+            cameras = select_cameras(store, scfg.cameras, f"variants.{scfg.variant}.cameras")
+        if key is not None:
+            out[key.kind].update(plan(key, store, cameras, check=False).keys)
     return out

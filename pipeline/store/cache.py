@@ -109,6 +109,28 @@ def _record_sha256(record: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(rest, sort_keys=True, default=str).encode()).hexdigest()
 
 
+def check_record(text: bytes, key: str, frames: int | None = None) -> dict[str, Any] | None:
+    """The record of an entry of `key` (of `frames` rows, when given) in `text`, or None when
+    it is not one: unparsable, its own checksum wrong, another format or key, rows that do
+    not add up."""
+    try:
+        record = json.loads(text.decode())
+        layout = record["parts"]
+        rows = sum(int(p[0][2][0]) for p in layout if p)
+        ok = (
+            isinstance(record, dict)
+            and record.get("record_sha256") == _record_sha256(record)
+            and record.get("format") == FORMAT
+            and record.get("key") == key
+            and isinstance(layout, list)
+            and rows == record.get("frames")
+            and (frames is None or rows == frames)
+        )
+    except (ValueError, KeyError, TypeError, IndexError, AttributeError):
+        ok = False
+    return record if ok else None
+
+
 def _sha256(path: Path) -> str:
     h = hashlib.sha256()
     with path.open("rb") as f:
@@ -291,20 +313,8 @@ class FeatureCache:
             return None
         except OSError as exc:
             return self._damaged(rec, os_error_message(exc))
-        try:
-            record = json.loads(text.decode())
-            layout = record["parts"]
-            ok = (
-                isinstance(record, dict)
-                and record.get("record_sha256") == _record_sha256(record)
-                and record.get("format") == FORMAT
-                and record.get("key") == key
-                and isinstance(layout, list)
-                and sum(int(p[0][2][0]) for p in layout if p) == frames == record.get("frames")
-            )
-        except (ValueError, KeyError, TypeError, IndexError, AttributeError):
-            ok = False
-        if not ok:
+        record = check_record(text, key, frames)
+        if record is None:
             return self._damaged(rec, "its record is not one of this key and episode")
         npz = self.path(key, ".npz")
         try:
@@ -312,7 +322,51 @@ class FeatureCache:
                 return self._damaged(npz, "its sha256 is not the recorded one")
         except OSError as exc:
             return self._damaged(npz, os_error_message(exc))
-        return Hit(self, key, frames, layout)
+        return Hit(self, key, frames, record["parts"])
+
+    def entries(self) -> list[str]:
+        """The keys whose record is here (entries committed, not checked), sorted."""
+        if not self.dir.is_dir():
+            return []
+        found = (f.stem for f in self.dir.glob("??/*.json"))
+        return sorted(k for k in found if _HEX64.fullmatch(k))
+
+    def check(self, key: str) -> str | None:
+        """Why the entry of `key` here is not whole (None: its record checks and its `.npz`
+        has the recorded sha256); what `s2 cache push` asks before it sends an entry."""
+        try:
+            record = check_record(self.path(key, ".json").read_bytes(), key)
+            if record is None:
+                return "its record is not one of this key"
+            if _sha256(self.path(key, ".npz")) != record.get("npz_sha256"):
+                return "its .npz's sha256 is not the recorded one"
+        except OSError as exc:
+            return os_error_message(exc)
+        return None
+
+    def adopt(self, key: str, npz: Path, rec: Path) -> str | None:
+        """Make the files `npz` and `rec` (fetched from elsewhere, in `self.tmp`) the entry of
+        `key`, if they check (record, then the `.npz`'s sha256): renamed into place, record
+        last, as a stage commits an entry. Returns why they were refused, else None."""
+        try:
+            record = check_record(rec.read_bytes(), key)
+            if record is None:
+                return "its record is not one of this key"
+            if _sha256(npz) != record.get("npz_sha256"):
+                return "its .npz's sha256 is not the recorded one"
+            final = self.path(key, ".npz")
+            final.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(npz, final)
+            os.replace(rec, self.path(key, ".json"))
+        except OSError as exc:
+            return os_error_message(exc)
+        return None
+
+    def remove(self, key: str) -> None:
+        """Remove the entry of `key`: its record first, so no reader sees half an entry."""
+        for suffix in (".json", ".npz"):
+            with contextlib.suppress(FileNotFoundError):
+                self.path(key, suffix).unlink()
 
     def _damaged(self, path: Path, why: str) -> Hit | None:
         log.warning("feature cache entry %s is damaged (%s): computing it again", path, why)

@@ -9,11 +9,11 @@ writers) claims its output here, so the rules live once:
   replaces only what this project wrote (a store whose root attributes say `s2-pipeline`, or
   what the sample writer's `owned` test recognises); anything else is refused with a message
   saying what is there. A symbolic link is replaced as a link: its target is never touched.
-- One writer per output: a lock file beside it (`.<name>.lock`, an advisory `flock`, released
-  by the kernel when its holder dies, even by kill -9) says who holds it (pid, host, since
-  when, command); a second writer is refused with that. Holding the lock is what proves that
-  partial folders of the output (`.<name>.partial-*`) belong to writers that are gone, so
-  only then are they removed.
+- One writer per output (`pipeline.store.locks`): a lock file beside it (`.<name>.lock`, an
+  advisory `flock`, released by the kernel when its holder dies, even by kill -9) says who
+  holds it (pid, host, since when, command); a second writer is refused with that. Holding the
+  lock is what proves that partial folders of the output (`.<name>.partial-*`) belong to
+  writers that are gone, so only then are they removed.
 - The work goes into a partial sibling; `commit` re-checks the output, then swaps the partial
   in with one atomic rename (Linux `renameat2`: `RENAME_EXCHANGE` / `RENAME_NOREPLACE`; two
   renames elsewhere) and removes what was replaced, so no `.old-*` stays behind.
@@ -21,41 +21,41 @@ writers) claims its output here, so the rules live once:
   runs when DVC then restores the output from its run-cache. So, before the lock is taken, the
   output's folder ignores those names when it lies in a git work tree (`ignore_leftovers`: a
   `.gitignore` block, unless git already ignores them), and every later claim or reader of the
-  output removes what a dead writer left (`sweep_leftovers`).
+  output removes what a dead writer left (`pipeline.store.leftovers`).
 - An OSError while writing (a full disk) names the output, and the file inside it.
 """
 
 from __future__ import annotations
 
 import atexit
-import contextlib
 import ctypes
 import ctypes.util
-import datetime
 import errno
-import fcntl
-import glob
 import json
 import logging
 import os
 import re
-import shutil
-import socket
 import sys
-import time
 import uuid
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from types import TracebackType
-from typing import IO
 
 from pipeline import interrupts
 from pipeline.errors import StoreError, os_error_message
+from pipeline.store.leftovers import (
+    PARTIAL,
+    ignore_leftovers,
+    leftovers_of,
+    remove,
+    resolved,
+    sweep_folder,
+)
+from pipeline.store.locks import OutputLock
 
 log = logging.getLogger(__name__)
 
 PRODUCER = "s2-pipeline"
-PARTIAL = ".partial-"
 _ZARR_TMP = re.compile(r"zarr\.[0-9a-f]{32}\.partial$")  # zarr writes zarr.json through one
 Owned = Callable[[Path], bool]  # "did this project write what is at this path?"
 
@@ -115,16 +115,12 @@ def _not_replaceable(path: Path, owned: Owned) -> str | None:
     return f"it is {describe(path)}, not something s2-pipeline wrote"
 
 
-def _resolved(path: Path) -> Path:
-    return Path(os.path.realpath(path))
-
-
 def check_inputs(out: Path, inputs: Sequence[Path]) -> None:
     """Refuse an output that is, contains or lies inside an input (whatever --force says)."""
-    target = _resolved(out.parent) / out.name
-    link = _resolved(out) if out.is_symlink() else None
+    target = resolved(out.parent) / out.name
+    link = resolved(out) if out.is_symlink() else None
     for given in inputs:
-        src = _resolved(Path(given))
+        src = resolved(Path(given))
         for where in filter(None, (target, link)):
             if where == src or (where.exists() and src.exists() and os.path.samefile(where, src)):
                 raise StoreError(f"{out}: is the input {given}; write the output elsewhere")
@@ -175,243 +171,6 @@ def check_output(
         raise StoreError(f"{parent}: the output folder {what_is}; create it first")
 
 
-# ---------------------------------------------------------------------------------------------
-# One writer per output
-
-
-def lock_path(out: Path) -> Path:
-    return out.parent / f".{out.name}.lock"
-
-
-def _holder(text: str) -> str:
-    try:
-        info = json.loads(text)
-        return (
-            f"pid {info['pid']} on host {info['host']}, since {info['since']}"
-            f" ({info.get('command', '?')})"
-        )
-    except (ValueError, KeyError, TypeError):
-        return "a process that has not said who it is yet"
-
-
-def _same_file(path: Path, f: IO[str]) -> bool:
-    """Is the open file `f` still the one at `path` (not removed or replaced meanwhile)?"""
-    try:
-        st, held = os.stat(path), os.fstat(f.fileno())
-    except OSError:
-        return False
-    return (st.st_dev, st.st_ino) == (held.st_dev, held.st_ino)
-
-
-def _dead_writer(note: str) -> bool:
-    """Does the lock note name a process of this host that is gone? (Its lock, then, is held
-    for a moment by a sweep removing what it left, `sweep_leftovers`.)"""
-    try:
-        info = json.loads(note)
-        if info["host"] != socket.gethostname():
-            return False
-        os.kill(int(info["pid"]), 0)
-    except ProcessLookupError:
-        return True
-    except (ValueError, KeyError, TypeError, OSError, OverflowError):
-        return False
-    return False
-
-
-class OutputLock:
-    """An exclusive advisory lock on one output, held while its writer runs."""
-
-    def __init__(self, out: Path) -> None:
-        self.out = out
-        self.path = lock_path(out)
-        self.file: IO[str] | None = None
-
-    def acquire(self) -> None:
-        waits = 0
-        while True:
-            try:
-                f = open(self.path, "a+")  # noqa: SIM115 - held open as the lock itself
-            except OSError as exc:
-                raise StoreError(
-                    f"{self.out}: cannot create its lock file ({os_error_message(exc, self.path)})"
-                ) from None
-            try:
-                fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError as exc:
-                f.seek(0)
-                note = f.read()
-                holder = _holder(note)
-                gone = not _same_file(self.path, f)  # its holder (a sweep) just removed it
-                f.close()
-                if exc.errno not in (errno.EAGAIN, errno.EACCES):
-                    raise StoreError(
-                        f"{self.out}: cannot lock it ({os_error_message(exc, self.path)})"
-                    ) from None
-                if gone:
-                    continue
-                if _dead_writer(note) and waits < 50:  # a sweep holds it for a moment
-                    waits += 1
-                    time.sleep(0.01)
-                    continue
-                raise StoreError(
-                    f"{self.out}: another s2 process is writing it ({holder}); wait for it to "
-                    f"finish, or stop it (if that process is gone, remove {self.path})"
-                ) from None
-            # The previous holder may have removed the file between our open and our lock.
-            if _same_file(self.path, f):
-                break
-            f.close()
-        self.file = f
-        info = {
-            "pid": os.getpid(),
-            "host": socket.gethostname(),
-            "since": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
-            "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])[:200],
-        }
-        with contextlib.suppress(OSError):  # a full disk: the lock holds without the note
-            f.seek(0)
-            f.truncate()
-            f.write(json.dumps(info))
-            f.flush()
-
-    def release(self) -> None:
-        if self.file is None:
-            return
-        with contextlib.suppress(OSError):
-            os.unlink(self.path)  # while still locked, so no one locks a file about to go
-        # A note that could not be written (a full disk) is still buffered: closing flushes it
-        # and fails again, which must not replace the error that names the output.
-        with contextlib.suppress(OSError):
-            self.file.close()
-        self.file = None
-
-
-# ---------------------------------------------------------------------------------------------
-# What killed writers leave: ignored by git, removed by whoever comes next
-
-LEFTOVER_PATTERNS = (f".*{PARTIAL}*", ".*.lock", ".*.old-*")  # the names beside an output
-_IGNORE_NOTE = "# s2-pipeline: partial outputs and locks of running (or killed) writers"
-
-
-_LEFTOVER = re.compile(r"^\.(?P<name>.+)\.(?:partial-.+|old-.+|lock)$")
-
-
-def _leftovers(out: Path) -> list[Path]:
-    """Partial and replaced copies of `out` beside it (`.<name>.partial-*`, `.<name>.old-*`)."""
-    try:
-        found = [
-            p
-            for pattern in (PARTIAL, ".old-")
-            for p in out.parent.glob(f".{glob.escape(out.name)}{pattern}*")
-        ]
-    except OSError:
-        return []
-    return sorted(p for p in found if (m := _LEFTOVER.match(p.name)) and m["name"] == out.name)
-
-
-def _our_note(f: IO[str]) -> bool:
-    """Is the lock file `f` one of ours: empty (killed before its note) or our JSON note?"""
-    try:
-        text = f.read(4096)
-        info = json.loads(text) if text.strip() else {"pid": None, "host": None}
-    except (OSError, ValueError):
-        return False
-    return isinstance(info, dict) and {"pid", "host"} <= info.keys()
-
-
-def sweep_leftovers(out: str | Path) -> None:
-    """Remove what a killed writer of `out` left beside it: its partial copies and its lock
-    file, when no live process holds that lock (the kernel releases a dead holder's `flock`).
-    Readers and claims call it, so the first s2 process to open the folder after a kill cleans
-    it, including after DVC restored the output from its run-cache without running anything.
-    A live writer's lock is never taken, so a running writer is never disturbed; a lock file
-    that is not one of ours is left alone."""
-    out = Path(out)
-    lock = lock_path(out)
-    stale = _leftovers(out)
-    if not os.path.lexists(lock):
-        # A writer holds its lock file for its partial's whole life: without one, they are stale.
-        for path in stale:
-            log.info("removing %s, left by a writer that was killed", path)
-            remove(path)
-        return
-    try:
-        f = open(lock)  # noqa: SIM115 - closed below
-    except OSError:
-        return
-    try:
-        try:
-            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            return  # held: its writer is alive
-        if not _same_file(lock, f) or not _our_note(f):
-            return  # a new writer's lock took its place meanwhile, or someone else's file
-        stale = _leftovers(out)  # under the lock: every one of them is a dead writer's
-        with contextlib.suppress(OSError):
-            os.unlink(lock)  # while locked, as `OutputLock.release` does
-    finally:
-        f.close()
-    log.info("removing %s, left by a writer that was killed", lock)
-    for path in stale:
-        log.info("removing %s, left by a writer that was killed", path)
-        remove(path)
-
-
-def sweep_folder(folder: str | Path) -> None:
-    """`sweep_leftovers` for every output of `folder` that has leftovers beside it (one
-    listing of the folder): a store's reader cleans its neighbours too, such as the partial
-    of a first run killed before its output ever existed."""
-    folder = Path(folder)
-    try:
-        names = os.listdir(folder)
-    except OSError:
-        return
-    for name in sorted({m["name"] for n in names if (m := _LEFTOVER.match(n))}):
-        sweep_leftovers(folder / name)
-
-
-def _git_work_tree(folder: Path) -> bool:
-    return any(os.path.lexists(p / ".git") for p in (folder, *folder.parents))
-
-
-def ignore_leftovers(folder: Path) -> None:
-    """Make git ignore the leftover names (`LEFTOVER_PATTERNS`) in `folder`, when it lies in a
-    git work tree and git does not ignore them yet: a block appended to `folder/.gitignore`
-    (created if need be, beside the output names DVC writes there). A lock file or partial of a
-    killed writer then never shows in `git status`. Best effort: a failure only logs."""
-    import subprocess
-
-    folder = _resolved(folder)
-    if not _git_work_tree(folder):
-        return
-    probes = [".s2-probe.partial-0", ".s2-probe.lock", ".s2-probe.old-0"]
-    try:
-        run = subprocess.run(
-            ["git", "check-ignore", "--", *probes],
-            cwd=folder,
-            capture_output=True,
-            text=True,
-            timeout=10,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return
-    if run.returncode not in (0, 1) or len(run.stdout.split()) == len(probes):
-        return  # not a work tree after all (128), or every name is ignored already
-    path = folder / ".gitignore"
-    try:
-        text = path.read_text() if path.exists() else ""
-        block = "\n".join([_IGNORE_NOTE, *LEFTOVER_PATTERNS]) + "\n"
-        if _IGNORE_NOTE in text:
-            return
-        tmp = folder / f".gitignore.s2-{uuid.uuid4().hex[:8]}"
-        tmp.write_text(text + ("\n" if text and not text.endswith("\n") else "") + block)
-        os.replace(tmp, path)
-    except OSError as exc:
-        with contextlib.suppress(OSError):
-            tmp.unlink(missing_ok=True)
-        log.warning("could not write %s: %s", path, os_error_message(exc, path))
-
-
 def _hdf5_errno(exc: BaseException) -> int | None:
     """The errno in an HDF5 library error (h5py raises a RuntimeError when a write fails at
     close: `... file write failed: ..., errno = 28, error message = 'No space left ...'`)."""
@@ -458,25 +217,6 @@ def _renameat2() -> Callable[[Path, Path, int], None] | None:
 _RENAMEAT2 = _renameat2() if sys.platform.startswith("linux") else None
 RENAME_NOREPLACE, RENAME_EXCHANGE = 1, 2
 _UNSUPPORTED = (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP)
-
-
-def remove(path: Path) -> None:
-    """Remove a file, a link (never its target) or a folder; say so if it cannot be done.
-
-    A folder is tried a few times: a writer's I/O threads (zarr's) may still be finishing a
-    file in it when an error makes the writer give up."""
-    for attempt in range(10):
-        try:
-            if path.is_symlink() or not path.is_dir():
-                path.unlink(missing_ok=True)
-            else:
-                shutil.rmtree(path)
-        except OSError as exc:
-            if attempt == 9:
-                log.warning("could not remove %s: %s", path, os_error_message(exc, path))
-        if not os.path.lexists(path):
-            return
-        time.sleep(0.02)
 
 
 def _place(tmp: Path, out: Path) -> Path | None:
@@ -576,7 +316,7 @@ class OutputClaim:
     def _remove_stale(self) -> None:
         """Partial and replaced outputs left by killed writers: ours to remove, as we hold the
         lock, so their writers are gone."""
-        for stale in _leftovers(self.out):
+        for stale in leftovers_of(self.out):
             log.info("removing %s, left by a writer that was killed", stale)
             remove(stale)
 
@@ -657,3 +397,18 @@ def is_picture(path: Path) -> bool:
         return False
     webp = head[:4] == b"RIFF" and head[8:12] == b"WEBP"
     return head.startswith(_PICTURE_MAGIC) or webp or head[4:8] == b"ftyp"
+
+
+RECORDING = "a Rerun recording (.rrd)"  # what `is_recording` recognises
+
+
+def is_recording(path: Path) -> bool:
+    """A Rerun recording by its first bytes (`RRF2`, or `RRF0` of older SDKs): what `--force`
+    may replace where `s2 view --save` writes."""
+    try:
+        if not path.is_file():
+            return False
+        with path.open("rb") as f:
+            return f.read(4) in (b"RRF2", b"RRF0", b"RRIS")
+    except OSError:
+        return False

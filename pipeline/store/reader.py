@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
+import s2_zarr_codecs  # noqa: F401  (registers its codecs with zarr, entry points or not)
 import zarr
 from zarr.errors import ZarrUserWarning
 
@@ -28,11 +29,12 @@ from pipeline import schema
 from pipeline.errors import StoreError
 from pipeline.store import manifest
 from pipeline.store.identity import first_line, identity, replaced_message
-from pipeline.store.outputs import sweep_folder
+from pipeline.store.leftovers import sweep_folder
 
 log = logging.getLogger(__name__)
 
 T = TypeVar("T")
+BLOCK_FRAMES = 1024  # frames `iter_episodes` reads at once, across short episodes
 
 
 class Store:
@@ -50,6 +52,10 @@ class Store:
             reason = "it does not exist" if not self.path.exists() else "no zarr.json"
             raise StoreError(f"{self.path}: not a zarr store ({reason})")
         self._identity = identity(self.path)
+        # Opened arrays by full name: opening one reads its metadata (milliseconds through
+        # zarr's event loop), which a store of 10,000 episodes read episode by episode cannot
+        # pay per read. A replaced store is still seen by the identity check after each read.
+        self._arrays: dict[str, zarr.Array] = {}
         try:
             self.group = zarr.open_group(self.path, mode="r")
             self.attrs: dict[str, Any] = dict(self.group.attrs)
@@ -102,9 +108,12 @@ class Store:
     def array(self, name: str) -> zarr.Array:
         """An array by its full name (`data/action`) or its name under data/ (`action`)."""
         key = name if "/" in name else f"{schema.DATA}/{name}"
+        if (known := self._arrays.get(key)) is not None:
+            return known
         node = _guarded(self, f"the metadata of {key}", lambda: self.group.get(key))
         if not isinstance(node, zarr.Array):
             raise StoreError(f"{self.path}: no array {key}; it has {', '.join(self.data_keys())}")
+        self._arrays[key] = node
         return node
 
     def read(self, name: str) -> np.ndarray:
@@ -190,17 +199,43 @@ class Store:
 
     def episode(self, i: int, keys: Sequence[str]) -> dict[str, np.ndarray]:
         """Episode `i` of each array in `keys`, one contiguous read per array."""
-        if not 0 <= i < self.n_episodes:
-            raise StoreError(f"{self.path}: no episode {i}; it has {self.n_episodes}")
+        self._check_episode(i)
         sl = self.episode_slice(i)
         return {k: self.read_rows(k, sl) for k in keys}
 
+    def _check_episode(self, i: int) -> None:
+        if not 0 <= i < self.n_episodes:
+            raise StoreError(f"{self.path}: no episode {i}; it has {self.n_episodes}")
+
     def iter_episodes(
-        self, keys: Sequence[str], episodes: Sequence[int] | None = None
+        self,
+        keys: Sequence[str],
+        episodes: Sequence[int] | None = None,
+        *,
+        block_frames: int = BLOCK_FRAMES,
     ) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
-        """(index, arrays) per episode, in order: memory follows one episode, not the store."""
-        for i in range(self.n_episodes) if episodes is None else episodes:
-            yield i, self.episode(i, keys)
+        """(index, arrays) per episode, in order. Consecutive episodes are read together, one
+        read per array for up to `block_frames` frames (an episode longer than that alone):
+        each read costs milliseconds of zarr's own, which 10,000 short episodes cannot pay
+        one by one. Memory follows one block, not the store."""
+        order = list(range(self.n_episodes) if episodes is None else episodes)
+        k = 0
+        while k < len(order):
+            self._check_episode(order[k])
+            run = [order[k]]
+            start, stop = self.episode_slice(run[0]).start, self.episode_slice(run[0]).stop
+            while (
+                k + len(run) < len(order)
+                and order[k + len(run)] == run[-1] + 1
+                and self.episode_slice(run[-1] + 1).stop - start <= block_frames
+            ):
+                run.append(run[-1] + 1)
+                stop = self.episode_slice(run[-1]).stop
+            block = {key: self.read_rows(key, slice(start, stop)) for key in keys}
+            for i in run:
+                sl = self.episode_slice(i)
+                yield i, {key: v[sl.start - start : sl.stop - start] for key, v in block.items()}
+            k += len(run)
 
     def frames(self, camera: str, indices: Sequence[int]) -> np.ndarray:
         """Frames of a camera array by global index, (n, H, W, 3) uint8."""

@@ -180,6 +180,92 @@ class _ArrayWriter:
         self.array.resize((self.rows, *self.row_shape))
 
 
+class _AutoArray:
+    """A camera array under `images: auto`: its first rows (codecs.SPAN_*) are kept until the
+    codec is chosen on them (`codecs.choose`); then the array is made, the rows and episode
+    ends kept are replayed into it, and every later call goes to it."""
+
+    def __init__(
+        self,
+        name: str,
+        row_shape: tuple[int, ...],
+        dtype: np.dtype,
+        storage: StorageConfig,
+        kind: str,
+        make: Callable[[codecs.ArrayCodec], _ArrayWriter],
+    ) -> None:
+        self.name, self.row_shape, self.dtype = name, row_shape, np.dtype(dtype)
+        self.storage, self.kind, self.make = storage, kind, make
+        row = max(1, int(np.prod(row_shape)) * self.dtype.itemsize)
+        self.span = max(1, min(codecs.SPAN_FRAMES, codecs.SPAN_BYTES // row))
+        self.kept = np.empty((self.span, *row_shape), dtype=self.dtype)
+        self.kept_rows = 0  # rows kept so far (all rows, until the array is made)
+        self.ends: list[int] = []
+        self.inner: _ArrayWriter | None = None
+
+    @property
+    def rows(self) -> int:
+        return self.inner.rows if self.inner is not None else self.kept_rows
+
+    def append(self, rows: np.ndarray) -> None:
+        if self.inner is not None:
+            return self.inner.append(rows)
+        if rows.shape[1:] != self.row_shape:
+            raise StoreError(
+                f"array {self.name}: rows of shape {rows.shape[1:]} do not match {self.row_shape}"
+            )
+
+        def copy(dest: np.ndarray, start: int, stop: int) -> None:
+            dest[...] = rows[start:stop]
+
+        self.fill(len(rows), copy)
+
+    def fill(self, n: int, read_into: Callable[[np.ndarray, int, int], None]) -> None:
+        if self.inner is not None:
+            return self.inner.fill(n, read_into)
+        take = min(n, self.span - self.kept_rows)
+        read_into(self.kept[self.kept_rows : self.kept_rows + take], 0, take)
+        self.kept_rows += take
+        if self.kept_rows == self.span:
+            self.open()
+        if take < n:
+            assert self.inner is not None
+            self.inner.fill(n - take, lambda dest, a, b: read_into(dest, a + take, b + take))
+
+    def end_episode(self) -> None:
+        if self.inner is not None:
+            return self.inner.end_episode()
+        self.ends.append(self.kept_rows)
+        if len(self.ends) >= codecs.SPAN_EPISODES:
+            self.open()
+
+    def open(self) -> _ArrayWriter:
+        """Choose the codec on the rows kept, make the array and replay them into it."""
+        if self.inner is None:
+            kept = self.kept[: self.kept_rows]
+            inner = self.make(codecs.choose(self.kind, self.name, kept, self.storage))
+            start = 0
+            for end in self.ends:
+                inner.append(kept[start:end])
+                inner.end_episode()
+                start = end
+            if start < len(kept):
+                inner.append(kept[start:])
+            self.inner, self.kept = inner, np.empty(0, dtype=self.dtype)
+        return self.inner
+
+    def finish(self) -> None:
+        self.open().finish()
+
+    @property
+    def codec(self) -> codecs.ArrayCodec:
+        return self.open().codec
+
+    @property
+    def layout(self) -> schema.Layout:
+        return self.open().layout
+
+
 class StoreWriter:
     """Write one store of a kind; use as a context manager and call `commit` at the end.
 
@@ -203,7 +289,7 @@ class StoreWriter:
             raise ValueError(f"unknown store kind {kind!r}")
         self.path = Path(path)
         self.kind = kind
-        self.arrays: dict[str, _ArrayWriter] = {}
+        self.arrays: dict[str, _ArrayWriter | _AutoArray] = {}
         self.episode_ends: list[int] = []
         self._meta: dict[str, np.ndarray] = {}
         self._queue: queue.Queue[_Shard | None] = queue.Queue(maxsize=2)
@@ -265,13 +351,19 @@ class StoreWriter:
         """Declare a per-frame array `data/<name>` with rows of `row_shape`."""
         key = f"{schema.DATA}/{name}"
         shape, dt = tuple(row_shape), np.dtype(dtype)
-        codec = codecs.codec_for(self.kind, key, shape, dt, self.storage)
-        # Lossless camera frames decode to the rows written: their digests can be taken here.
-        digest = schema.is_camera_array(self.kind, key, shape, dt) and not codec.lossy
-        with self._io(), interrupts.deferred():  # a zarr call (see __init__)
-            self.arrays[key] = _ArrayWriter(
-                self.tmp, key, shape, dt, self._queue, self.group, codec, digest
-            )
+
+        def make(codec: codecs.ArrayCodec) -> _ArrayWriter:
+            # Lossless camera frames decode to the rows written: their digests are taken here.
+            digest = schema.is_camera_array(self.kind, key, shape, dt) and not codec.lossy
+            with self._io(), interrupts.deferred():  # a zarr call (see __init__)
+                return _ArrayWriter(
+                    self.tmp, key, shape, dt, self._queue, self.group, codec, digest
+                )
+
+        if codecs.is_auto(self.kind, key, shape, dt, self.storage):
+            self.arrays[key] = _AutoArray(key, shape, dt, self.storage, self.kind, make)
+        else:
+            self.arrays[key] = make(codecs.codec_for(self.kind, key, shape, dt, self.storage))
 
     def append(self, name: str, rows: np.ndarray) -> None:
         """Add rows to `data/<name>` (converted to its dtype)."""
@@ -295,6 +387,9 @@ class StoreWriter:
         self.episode_ends.append(total)
         for a in self.arrays.values():
             a.end_episode()
+        for key, a in list(self.arrays.items()):
+            if isinstance(a, _AutoArray) and a.inner is not None:
+                self.arrays[key] = a.inner
 
     def write_rows(self, arrays: dict[str, np.ndarray]) -> None:
         """Append rows to several `data/<name>` arrays at once; an array is declared on first
@@ -338,7 +433,9 @@ class StoreWriter:
         if open_rows:
             raise StoreError(f"{self.path}: rows after the last end_episode(): {open_rows}")
         interrupts.check()
-        for key, a in self.arrays.items():
+        for key, a in list(self.arrays.items()):
+            if isinstance(a, _AutoArray):  # a source shorter than the sample span
+                self.arrays[key] = a = a.open()
             if a.hasher is not None:
                 name = f"{schema.FRAMES_DIGEST_PREFIX}{key.removeprefix(schema.DATA + '/')}"
                 self._meta[name] = np.array(a.digests, dtype=str)

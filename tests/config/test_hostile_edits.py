@@ -67,6 +67,7 @@ def _commands(out: Path, params: Path) -> dict[str, list[str | Path]]:
     }
 
 
+@pytest.mark.slow  # generated variants, each an s2 command (about 10 s)
 def test_params_that_are_no_params_file_are_refused(tmp_path: Path, fuzz_pool: Pool) -> None:
     jobs, meta = [], []
     for kind in BAD_KINDS:

@@ -10,9 +10,7 @@ line naming the file it was writing, leaving nothing behind.
 
 from __future__ import annotations
 
-import resource
 import shutil
-import signal
 import subprocess
 import sys
 from collections.abc import Callable, Sequence
@@ -86,27 +84,33 @@ def test_sample_numbers_out_of_range(fuzz_pool: Pool, tmp_path: Path) -> None:
     assert sorted(p.name for p in (tmp_path / "edge").iterdir()) == [MARKER, "episode_0.bag"]
 
 
+# `s2` with SIGXFSZ ignored and RLIMIT_FSIZE set by the process itself, before the command runs:
+# a `preexec_fn` would run Python between fork and exec, which can deadlock when the test
+# process has other threads (this test runs two at once), and Popen then waits forever.
+_LIMITED = (
+    "import resource, runpy, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+    "n = int(sys.argv.pop(1)); "
+    "n < 0 or resource.setrlimit(resource.RLIMIT_FSIZE, (n, resource.RLIM_INFINITY)); "
+    "runpy.run_module('pipeline.cli', run_name='__main__', alter_sys=True)"
+)
+
+
 def _run(argv: Sequence[str | Path], limit: int | None = None, mount: Path | None = None) -> Any:
     """`s2 ARGV` as a process; with `limit`, no file it writes may grow past that many bytes
     (SIGXFSZ ignored, so the write fails with EFBIG instead of killing it); with `mount`, on a
     tmpfs of `limit` KiB mounted there (a namespace of its own), whose files it lists after."""
-    cmd = [sys.executable, "-m", "pipeline.cli", *map(str, argv)]
-
-    def limited() -> None:
-        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-        if limit is not None and mount is None:
-            resource.setrlimit(resource.RLIMIT_FSIZE, (limit, resource.RLIM_INFINITY))
-
     if mount is not None:
+        cmd = [sys.executable, "-m", "pipeline.cli", *map(str, argv)]
         script = (
             f"mount -t tmpfs -o size={limit}k tmpfs {mount} && {' '.join(cmd)}; rc=$?; "
             f"echo {LISTING}; ls -A {mount}; exit $rc"
         )
         cmd = ["unshare", "-rm", "sh", "-c", script]
+    else:
+        size = -1 if limit is None else limit
+        cmd = [sys.executable, "-c", _LIMITED, str(size), *map(str, argv)]
     try:
-        res = subprocess.run(
-            cmd, cwd=REPO, capture_output=True, text=True, timeout=120, preexec_fn=limited
-        )
+        res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=120)
     except subprocess.TimeoutExpired:
         return {"hang": True}
     left = res.stdout.split(LISTING, 1)[1].split() if LISTING in res.stdout else []

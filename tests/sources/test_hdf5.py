@@ -61,7 +61,8 @@ def test_sample_imports_exactly(sample_h5: Path, tmp_path: Path) -> None:
     assert len(store.attrs["source"]["sha256"]) == 64
     assert store.attrs["schema"] == "imported" and store.attrs["schema_version"] == 1
     img = store.array("robot0_eye_in_hand_image")
-    assert img.chunks == (1, 128, 128, 3) and img.shards is not None  # JPEG-XL: a frame a chunk
+    rows = store.attrs["storage"]["data/robot0_eye_in_hand_image"]["chunk_rows"]  # auto's choice
+    assert img.chunks == (rows, 128, 128, 3) and img.shards is not None
 
 
 def test_source_sha256_is_the_files_and_cached(
@@ -165,7 +166,7 @@ def test_gzip_obs_and_many_shards(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
     demos = {f"demo_{i}": random_demo(rng, 7 + i) for i in range(1, 4)}
     src = write_robomimic(tmp_path / "gz.hdf5", demos, compression="gzip")
     out = tmp_path / "gz.zarr"
-    import_hdf5(hdf5_source(src), out)
+    import_hdf5(hdf5_source(src, storage={"images": "jpegxl"}), out)  # a frame a chunk
     store = Store(out)
     img = store.array("agentview_image")
     assert img.shards == (5, 8, 8, 3)

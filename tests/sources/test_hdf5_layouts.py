@@ -127,7 +127,8 @@ def test_cli_import_inspect_and_errors(sample_h5: Path, tmp_path: Path, run_cli)
     rc, text, _ = run_cli("inspect", out, "--json")
     info = json.loads(text)
     assert info["arrays"]["data/action"]["shape"] == [36, 12]
-    assert info["arrays"]["data/robot0_eye_in_hand_image"]["chunks"] == [1, 128, 128, 3]
+    rows = info["attributes"]["storage"]["data/robot0_eye_in_hand_image"]["chunk_rows"]
+    assert info["arrays"]["data/robot0_eye_in_hand_image"]["chunks"] == [rows, 128, 128, 3]
     assert info["filter_keys"] == {"train": 2, "valid": 1}
     rc, _, err = run_cli("import", "hdf5", sample_h5, out)
     assert (

@@ -295,6 +295,7 @@ variants:
 ray: {{enabled: false, threads_per_actor: 1, frames_per_task: 2}}
 cache: {{dir: {cache}}}
 experiments: {{}}
+exports: {{}}
 """
 
 

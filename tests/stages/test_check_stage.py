@@ -32,6 +32,7 @@ depth: {normalize: frame, batch_size: 8}
 variants: {}
 ray: {enabled: false, address: null, actors: 1}
 experiments: {}
+exports: {}
 """
 
 
@@ -68,7 +69,7 @@ def test_a_noop_repro_runs_nothing(repo: Path) -> None:
         (  # a misspelt section: no stage lists it, so DVC alone would run nothing
             ("depth: {", "depht: {"),
             "unknown key depht (known keys: sources, models, depth, segment, variants, ray, "
-            "cache, experiments)",
+            "cache, experiments, exports)",
         ),
         (  # a misspelt key of a section depth@ reads: DVC alone would run depth@rice
             ("batch_size: 8", "batchsize: 8"),

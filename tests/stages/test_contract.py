@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from pipeline.stages import assemble, depth, importing, segment
+from pipeline.stages import assemble, depth, export, importing, segment
 from pipeline.stages.runner import Stage
 from tests.conftest import REPO
 from trainer.stages.evaluate import EVALUATE_STAGE
@@ -24,6 +24,7 @@ SPECS: dict[str, Stage] = {
         depth.STAGE,
         segment.STAGE,
         assemble.STAGE,
+        export.STAGE,
         TRAIN_STAGE,
         EVALUATE_STAGE,
     )

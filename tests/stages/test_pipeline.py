@@ -49,6 +49,7 @@ variants:               # a variant = a source seen through a prompt
   cereal: {source: cereal, prompt: "cereal. bowl."}
 ray: {enabled: true, address: null, actors: 1, frames_per_task: 6}
 experiments: {}         # dvc.yaml's train@/evaluate@ iterate over it: present, even if empty
+exports: {}             # and export@ over this one
 """
 ALL = {
     *(f"{s}@{n}" for s in ("import", "depth") for n in ("rice", "cereal")),

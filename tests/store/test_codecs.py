@@ -22,7 +22,7 @@ from pipeline.sources import import_source
 from pipeline.store import Store, StoreWriter, write_parts
 from pipeline.store import codecs as storage
 
-CODECS = ("lz4", "zstd", "jpegxl", "h264")
+CODECS = ("lz4", "zstd", "jpegxl", "delta-zstd", "h264-lossless", "auto", "h264")
 LOSSY = {"h264": 40.0}  # codec -> the PSNR (dB) it keeps on camera-like frames, as documented
 
 
@@ -65,11 +65,12 @@ def test_every_codec_round_trips(tmp_path: Path, frames: list[np.ndarray], image
     np.testing.assert_array_equal(np.asarray(store.array("cam_image")[15:33]), got[15:33])
     np.testing.assert_array_equal(store.array("action")[:, 0], [0.125] * 21 + [1.125] * 13)
     record = store.attrs[schema.ATTR_STORAGE]
-    assert record["data/cam_image"] == {
-        "codec": images,
-        "lossy": images in LOSSY,
-        "chunk_rows": 1 if images == "jpegxl" else 16,  # JPEG-XL: one frame a chunk
-    }
+    cam = dict(record["data/cam_image"])
+    if images == "auto":  # chose one of the candidates (tests/store/test_auto_codec.py)
+        assert cam.pop("auto")["chosen"] == f"{cam['codec']}@{cam['chunk_rows']}"
+        images = cam["codec"]
+    chunk = {"jpegxl": 1, "delta-zstd": 32}.get(images, 16)  # JPEG-XL: one frame a chunk
+    assert cam == {"codec": images, "lossy": images in LOSSY, "chunk_rows": chunk}
     assert record["data/action"]["codec"] == "lz4" and not record["data/action"]["lossy"]
 
 
@@ -100,8 +101,21 @@ def test_stores_open_with_plain_zarr_without_s2_pipeline(
     tmp_path: Path, frames: list[np.ndarray]
 ) -> None:
     """What the README says: zarr and s2-zarr-codecs (its entry points) read every choice, in a
-    process that never imports s2-pipeline."""
-    for images in CODECS:
+    process that never imports s2-pipeline. A codec added to s2-zarr-codecs after it was
+    installed has no entry point until it is installed again (`uv pip install -e
+    ./s2-zarr-codecs`): such codecs are left out here, with a warning."""
+    from importlib.metadata import entry_points
+
+    installed = {ep.name for ep in entry_points(group="zarr.codecs")}
+    if "s2_delta_zstd" not in installed:
+        import warnings
+
+        warnings.warn(
+            "s2-zarr-codecs is installed without the s2_delta_zstd entry point: install it again",
+            stacklevel=1,
+        )
+    codecs = [c for c in CODECS if "s2_delta_zstd" in installed or c not in ("delta-zstd", "auto")]
+    for images in codecs:
         _write(tmp_path / f"{images}.zarr", frames, images)
     code = (
         "import json, sys, zarr\n"
@@ -113,7 +127,7 @@ def test_stores_open_with_plain_zarr_without_s2_pipeline(
         "assert not [m for m in sys.modules if m == 'pipeline' or m.startswith('pipeline.')]\n"
         "print(json.dumps(out))\n"
     )
-    paths = [str(tmp_path / f"{c}.zarr") for c in CODECS]
+    paths = [str(tmp_path / f"{c}.zarr") for c in codecs]
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     res = subprocess.run(
         [sys.executable, "-c", code, *paths],
@@ -125,7 +139,7 @@ def test_stores_open_with_plain_zarr_without_s2_pipeline(
     )
     got = json.loads(res.stdout)
     want = np.concatenate(frames)
-    for images, path in zip(CODECS, paths, strict=True):
+    for images, path in zip(codecs, paths, strict=True):
         shape, total = got[path]
         assert shape == list(want.shape)
         if images not in LOSSY:
@@ -170,7 +184,7 @@ def test_masks_depth_actions_never_lossy(
             if not (lossy_allowed and images in LOSSY):
                 np.testing.assert_array_equal(g[key][:], values)
                 meta = json.dumps(g[key].metadata.to_dict()["codecs"])
-                assert "s2_h264" not in meta
+                assert lossy_allowed or "s2_h264" not in meta
     # And in the one place that decides, for any name, kind and row shape:
     for kind in schema.KINDS:
         for name in ("data/action", "data/x_depth", "data/x_mask", "data/x_spatial_semantic"):
@@ -205,7 +219,9 @@ def test_storage_params_are_checked() -> None:
             Hdf5SourceConfig, {"kind": "hdf5", "path": "x", "storage": storage}, "params.yaml"
         )
 
-    with pytest.raises(ConfigError, match=r"storage.images is 'av1'; allowed: 'lz4', 'zstd'"):
+    with pytest.raises(
+        ConfigError, match=r"storage.images is 'av1'; allowed: 'auto', 'lz4', 'zstd'"
+    ):
         parse({"images": "av1"})
     with pytest.raises(ConfigError, match=r"storage.crf is 52; it must be between 0 and 51"):
         parse({"images": "h264", "crf": 52})
@@ -221,7 +237,7 @@ def test_layout_and_codec_chunking() -> None:
         np.dtype("u1"),
     )
     assert small.chunk_rows == 16 and small.shard_rows % 16 == 0
-    jxl = storage.codec_for("imported", "c", (128, 128, 3), np.dtype("u1"))  # the default
+    jxl = storage.codec_for("imported", "c", (128, 128, 3), np.dtype("u1"), StorageConfig("jpegxl"))
     assert (
         jxl.name == "jpegxl" and storage.layout(jxl, (128, 128, 3), np.dtype("u1")).chunk_rows == 1
     )

@@ -107,6 +107,7 @@ def _snapshot(path: Path) -> Any:
     return ("file", path.read_bytes()) if path.exists() else None
 
 
+@pytest.mark.slow  # generated variants, each an s2 command (about 20 s)
 def test_pictures_there_already(
     made: dict[str, Path], tiny: Path, tmp_path: Path, fuzz_pool: Pool
 ) -> None:

@@ -3,7 +3,7 @@
 A writer killed with kill -9 leaves its hidden partial output and its lock file beside the
 output; when DVC then restores the output from its run-cache, nothing of this project runs.
 So the output's folder ignores those names from the moment the lock is taken (a `.gitignore`
-block, `outputs.ignore_leftovers`), and whichever s2 process opens the output next, a reader
+block, `leftovers.ignore_leftovers`), and whichever s2 process opens the output next, a reader
 (`Store`) or a writer, removes them when no live process holds the lock (`sweep_leftovers`).
 
 Variants: four writers (import, depth, the two sample writers) killed at generated moments
@@ -27,7 +27,7 @@ import pytest
 
 from pipeline.cli import main
 from pipeline.samples.hdf5 import write_sample_hdf5
-from pipeline.store.outputs import LEFTOVER_PATTERNS
+from pipeline.store.leftovers import LEFTOVER_PATTERNS
 from tests.dvc_repo import dvc, edit_params, make_dvc_repo, ran
 from tests.fuzz import Pool, Tally, cli_job, leftovers, verdict
 

@@ -22,7 +22,8 @@ from pipeline.errors import StoreError
 from pipeline.samples.bags import write_sample_bags
 from pipeline.samples.hdf5 import write_sample_hdf5
 from pipeline.store import Store, StoreWriter
-from pipeline.store.outputs import claim_output, lock_path
+from pipeline.store.locks import lock_path
+from pipeline.store.outputs import claim_output
 
 
 def _sha(path: Path) -> str:
@@ -219,7 +220,7 @@ def test_a_reader_removes_a_dead_writers_leftovers_never_a_live_ones(tmp_path: P
 def test_leftover_names_are_ignored_by_git_once(tmp_path: Path) -> None:
     import subprocess
 
-    from pipeline.store.outputs import LEFTOVER_PATTERNS
+    from pipeline.store.leftovers import LEFTOVER_PATTERNS
 
     repo = tmp_path / "repo"
     (repo / "data").mkdir(parents=True)

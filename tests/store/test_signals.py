@@ -24,7 +24,7 @@ import pytest
 
 from pipeline.samples.hdf5 import write_sample_hdf5
 from pipeline.store import Store
-from pipeline.store.outputs import lock_path
+from pipeline.store.locks import lock_path
 
 S2 = [sys.executable, "-m", "pipeline.cli"]
 

@@ -10,6 +10,7 @@ import pytest
 import zarr
 
 from pipeline import schema
+from pipeline.config import StorageConfig
 from pipeline.errors import StoreError
 from pipeline.store import Store, StoreWriter
 
@@ -21,7 +22,9 @@ def _write(
     total = sum(episodes)
     img = rng.integers(0, 256, (total, 6, 5, 3), dtype=np.uint8)
     vec = rng.normal(size=(total, 4)).astype(np.float32)
-    with StoreWriter(path, "imported", force=force) as w:
+    # JPEG-XL, one frame a chunk: shards of a few frames (the default, auto, may choose 16-32)
+    jxl = StorageConfig(images="jpegxl")
+    with StoreWriter(path, "imported", force=force, storage=jxl) as w:
         w.add_array("cam", (6, 5, 3), np.uint8)
         w.add_array("action", (4,), np.float32)
         start = 0

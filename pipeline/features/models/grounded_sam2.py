@@ -262,13 +262,11 @@ class Sam2:
         amp: bool = True,
         decode_batch: int = 16,
     ) -> None:
-        from transformers import Sam2Model
-
         self.info = model
         self.device = device
         self.amp = amp  # bf16 autocast on CUDA
         self.decode_batch = decode_batch
-        self.model = load("weights", model, Sam2Model.from_pretrained)
+        self.model = self._load(model)
         self.model.to(device).eval()
         cfg = _sam2_preprocess_config(model.path)
         self.mean: tuple[float, ...] = cfg["mean"]
@@ -281,6 +279,22 @@ class Sam2:
                 f"the model's input side {side}; {FETCH_HINT}"
             )
         self.size = (side, side)
+
+    def _load(self, model: ResolvedModel) -> Any:
+        """The image model; it loads a video checkpoint too (the Hub's facebook/sam2.1-hiera-*
+        are `sam2_video`), leaving out the memory weights it has no use for."""
+        from transformers import Sam2Config, Sam2Model
+
+        saved = read_json(model.path / "config.json")
+        if saved.get("model_type") != "sam2_video":
+            return load("weights", model, Sam2Model.from_pretrained)
+        # The image model's parts of the video config, so transformers need not warn that a
+        # `sam2_video` config builds a `sam2` model (the memory weights are left out anyway).
+        parts = ("vision_config", "prompt_encoder_config", "mask_decoder_config")
+        config = load(
+            "config", model, lambda _: Sam2Config(**{k: saved[k] for k in parts if k in saved})
+        )
+        return load("weights", model, Sam2Model.from_pretrained, config=config)
 
     def preprocess(self, images: torch.Tensor) -> torch.Tensor:
         """(N,3,H,W) uint8 → (N,3,S,S) float32, the resize and normalisation of transformers."""

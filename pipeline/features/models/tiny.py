@@ -1,6 +1,7 @@
 """`s2 models tiny DIR`: randomly initialised smoke models of the three real architectures.
 
-Same classes as the real weights (GroundingDinoForObjectDetection, Sam2Model,
+Same classes as the real weights (GroundingDinoForObjectDetection, Sam2VideoModel, which
+Sam2Model loads too, as it loads the Hub's facebook/sam2.1-hiera-*, and
 DepthAnythingForDepthEstimation), tiny configs, their processors and a BERT WordPiece tokenizer
 built here from a letter-level vocabulary (so no download), written with `save_pretrained`: they
 load through exactly the code real weights do. Each directory carries `s2_smoke_model.json`;
@@ -29,6 +30,15 @@ SAM2_SIZE = 64  # tiny SAM2 square input (real: 1024): a 4x4 image embedding, 16
 DINO_SIZE = 64  # tiny Grounding DINO shortest edge (real: 800), longest edge twice that
 DINO_D_MODEL = 64  # at 64 px the extra (4th) feature level is 1x1; GroupNorm(32 groups) accepts
 # a one-frame batch there only with >= 2 channels a group
+SAM2_HIDDEN = 128  # the video model's memory is 64 channels wide (its cross-attention's
+# fixed key width), and its object pointers are cut into two or more memory-wide tokens
+# The tiny memory bank: one small layer of memory attention, the real model's memory length.
+TINY_MEMORY = {
+    "memory_attention_num_layers": 1,
+    "memory_attention_feed_forward_hidden_size": 64,
+    "memory_fuser_num_layers": 1,
+    "memory_fuser_intermediate_dim": 64,
+}
 DEPTH_SIZE = 28  # tiny Depth-Anything input (real: 518); a multiple of the patch size 14
 
 
@@ -144,15 +154,15 @@ def tiny_segmenter_config(side: int = SAM2_SIZE) -> Any:
         backbone_config=hiera,
         backbone_channel_list=[64, 32, 16, 8],
         backbone_feature_sizes=[[s // 4, s // 4], [s // 8, s // 8], [s // 16, s // 16]],
-        fpn_hidden_size=32,
+        fpn_hidden_size=SAM2_HIDDEN,
     )
     config = Sam2Config(
         vision_config=vision,
         prompt_encoder_config=Sam2PromptEncoderConfig(
-            hidden_size=32, image_size=s, patch_size=16, mask_input_channels=4
+            hidden_size=SAM2_HIDDEN, image_size=s, patch_size=16, mask_input_channels=4
         ),
         mask_decoder_config=Sam2MaskDecoderConfig(
-            hidden_size=32,
+            hidden_size=SAM2_HIDDEN,
             mlp_dim=32,
             num_hidden_layers=1,
             num_attention_heads=2,
@@ -162,11 +172,38 @@ def tiny_segmenter_config(side: int = SAM2_SIZE) -> Any:
     return config
 
 
-def save_segmenter(out: Path, config: Any) -> None:
-    """A random Sam2Model of `config` and the preprocessor config the Hub's SAM2 repos carry."""
-    from transformers import Sam2Model
+def video_config(image: Any, **memory: Any) -> Any:
+    """The `Sam2VideoConfig` of the image model `image` (a `Sam2Config`): its vision, prompt
+    and mask parts, a memory bank as wide as its features (`memory`: other settings; the
+    defaults are the real checkpoints')."""
+    from transformers import Sam2VideoConfig
 
-    Sam2Model(config).eval().save_pretrained(out)
+    s = image.prompt_encoder_config.image_size
+    hidden = image.vision_config.fpn_hidden_size
+    wide = {"memory_attention_hidden_size", "memory_encoder_hidden_size"}
+    wide |= {"mask_downsampler_embed_dim", "memory_fuser_embed_dim"}
+    return Sam2VideoConfig(
+        vision_config=image.vision_config.to_dict(),
+        prompt_encoder_config=image.prompt_encoder_config.to_dict(),
+        mask_decoder_config=image.mask_decoder_config.to_dict(),
+        image_size=s,
+        memory_attention_rope_feat_sizes=[s // 16, s // 16],  # the image embedding's side
+        **{**dict.fromkeys(wide, hidden), **memory},
+    )
+
+
+def save_segmenter(out: Path, config: Any, memory: dict[str, Any] | None = None) -> None:
+    """A random SAM2 of the image `config` saved as the Hub's SAM2.1 repos are: a
+    `Sam2VideoModel` checkpoint (memory bank `memory`, default the real one's) whose image
+    part is exactly `Sam2Model(config)`'s weights, and the preprocessor config they carry."""
+    from transformers import Sam2Model, Sam2VideoModel
+
+    image = Sam2Model(config).eval()
+    video = Sam2VideoModel(video_config(config, **(memory or {}))).eval()
+    left = video.load_state_dict(image.state_dict(), strict=False).unexpected_keys
+    if left:  # the two classes no longer share their image part: say so, do not guess
+        raise ModelError(f"Sam2VideoModel has no place for Sam2Model's {left[:3]}")
+    video.save_pretrained(out)
     s = config.prompt_encoder_config.image_size
     # Sam2ImageProcessor needs torchvision; its config is plain JSON, written as the Hub has it.
     (out / "preprocessor_config.json").write_text(
@@ -192,7 +229,7 @@ def save_segmenter(out: Path, config: Any) -> None:
 
 def write_segmenter(out: Path, seed: int) -> None:
     torch.manual_seed(seed)
-    save_segmenter(out, tiny_segmenter_config())
+    save_segmenter(out, tiny_segmenter_config(), TINY_MEMORY)
 
 
 def tiny_depth_config() -> Any:
