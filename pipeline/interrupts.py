@@ -2,11 +2,13 @@
 
 A signal handler raises `Interrupted` (a `KeyboardInterrupt`) at whatever bytecode the main
 thread runs next. When that happens inside a `__del__`, a generator's finaliser or a weakref
-callback, Python prints "Exception ignored in ..." with a traceback and carries on, so an
-import could print a traceback and still finish with exit 0. The signal is therefore also
-recorded: `check()`, which the store writer calls on every append and before it commits,
-raises it again, so a swallowed interrupt still stops the work before anything is committed,
-and the command exits 128 + the signal's number. `deferred()` holds signals back across a
+callback, Python hands it to `sys.unraisablehook` (which prints "Exception ignored in ..."
+with a traceback) and carries on, so an import could print a traceback and still finish with
+exit 0. The signal is therefore also recorded: `check()`, which the store writer calls on every
+append and before it commits, raises it again, so a swallowed interrupt still stops the work
+before anything is committed, and the command exits 128 + the signal's number; and for the
+duration the unraisable hook drops our own swallowed `Interrupted` silently (any other
+unraisable exception is reported as before). `deferred()` holds signals back across a
 few lines that must not be cut in half (the rename that puts a store in place).
 `run_command` is the shell of every command (`s2` and the DVC stage scripts alike).
 """
@@ -69,6 +71,19 @@ def _handler(signum: int, frame: FrameType | None) -> None:
     # A second signal while cleaning up after the first: let the clean-up finish.
 
 
+Hook = Callable[["sys.UnraisableHookArgs"], object]
+
+
+def _unraisable_hook(previous: Hook) -> Hook:
+    def hook(unraisable: sys.UnraisableHookArgs) -> None:
+        if isinstance(unraisable.exc_value, Interrupted):
+            _state["raised"] = 0  # swallowed: `check()` raises it where it can stop the work
+            return
+        previous(unraisable)
+
+    return hook
+
+
 @contextlib.contextmanager
 def deferred() -> Iterator[None]:
     """Hold signals back for the duration; one received meanwhile is raised at the end."""
@@ -88,7 +103,9 @@ def handle_signals() -> Iterator[None]:
         yield
         return
     previous = {s: signal.getsignal(s) for s in SIGNALS}
+    previous_hook = sys.unraisablehook
     _state.update(pending=None, defer=0, raised=0)
+    sys.unraisablehook = _unraisable_hook(previous_hook)
     for s in SIGNALS:
         signal.signal(s, _handler)
     try:
@@ -96,6 +113,7 @@ def handle_signals() -> Iterator[None]:
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
+        sys.unraisablehook = previous_hook
         _state.update(pending=None, defer=0, raised=0)
 
 

@@ -38,6 +38,9 @@ def pytest_configure(config: pytest.Config) -> None:
     (session and module fixtures) go to a folder of the run's own, never ~/.cache."""
     caches = Path(tempfile.mkdtemp(prefix="s2-test-cache-"))
     os.environ["S2_CACHE_DIR"] = str(caches)
+    # Ray Data's usage-collection actor is started in every cluster a driver uses unless
+    # usage stats are off, and on 2 shared cores it was seen spinning at 90% of a core.
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     config.add_cleanup(lambda: shutil.rmtree(caches, ignore_errors=True))
     if "RAY_AUTH_TOKEN_PATH" in os.environ:
         return

@@ -121,22 +121,19 @@ def test_a_worker_lost_while_shipping_is_replaced(
 
 
 def test_auto_reads_the_store_where_every_node_can(
-    world: dict[str, Path], monkeypatch: pytest.MonkeyPatch
+    world: dict[str, Path], ray_head: RayCluster, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """The same two nodes, the second one seeing the data folder: the probe finds the store
-    there, so the actors read it themselves (nothing shipped), to the same bytes."""
+    """On the test run's own cluster, whose node sees the data folder, the probe finds the
+    store, so the actors read it themselves (nothing shipped), to the same bytes. (Not a second
+    two-node cluster: beside this module's and the run's own, a third one on 2 cores starves
+    Ray's gRPC threads, a load of hundreds.)"""
     from pipeline.execution.ray_executor import RayExecutor
     from pipeline.stages.tasks import DepthTask
 
-    cluster = RayCluster(head_cpus=0, head_gpus=0)
-    try:
-        cluster.add_node(cpus=1, gpus=0)
-        monkeypatch.setenv("RAY_ADDRESS", cluster.address)
-        cfg = depth_stage(params(world["models"], actors=1))
-        task = DepthTask(str(world["data"] / "s.zarr"), (CAM,), cfg.models, cfg.depth)
-        with RayExecutor(cfg.ray) as ex:
-            assert ex.plan is not None and ex._frames_from(task, ex.plan) == "store"
-        build_depth(cfg, world["data"] / "s.zarr", world["out"] / "depth-shared.zarr")
-    finally:
-        cluster.stop()
+    monkeypatch.setenv("RAY_ADDRESS", ray_head.address)
+    cfg = depth_stage(params(world["models"], actors=1))
+    task = DepthTask(str(world["data"] / "s.zarr"), (CAM,), cfg.models, cfg.depth)
+    with RayExecutor(cfg.ray) as ex:
+        assert ex.plan is not None and ex._frames_from(task, ex.plan) == "store"
+    build_depth(cfg, world["data"] / "s.zarr", world["out"] / "depth-shared.zarr")
     assert digest(world["out"] / "depth-shared.zarr") == digest(world["out"] / "depth-one.zarr")
