@@ -10,7 +10,6 @@ can only have been computed from frames the driver shipped.
 
 from __future__ import annotations
 
-import hashlib
 import logging
 from collections.abc import Iterator
 from pathlib import Path
@@ -26,6 +25,7 @@ from pipeline.sources.hdf5 import import_hdf5
 from pipeline.stages.depth import build_depth
 from pipeline.stages.segment import build_masks
 from tests.ray_cluster import RayCluster, can_hide
+from tests.trees import tree_digest
 
 pytestmark = pytest.mark.slow  # a Ray cluster of two nodes
 
@@ -42,15 +42,6 @@ def params(models: Path, **ray: Any) -> Any:
             "cache": {"enabled": False},
         }
     )
-
-
-def digest(path: Path) -> str:
-    h = hashlib.sha256()
-    for f in sorted(path.rglob("*")):
-        if f.is_file():
-            h.update(str(f.relative_to(path)).encode())
-            h.update(f.read_bytes())
-    return h.hexdigest()
 
 
 @pytest.fixture(scope="module")
@@ -102,8 +93,8 @@ def test_auto_ships_the_frames_and_the_stores_equal_a_one_node_run(
         build_masks(segment_stage(p, "s"), w["data"] / "s.zarr", w["out"] / "mask.zarr")
     said = [r.getMessage() for r in caplog.records if "cannot read" in r.getMessage()]
     assert len(said) == 2 and "1 of 1 node(s) cannot read" in said[0]
-    assert digest(w["out"] / "depth.zarr") == digest(w["out"] / "depth-one.zarr")
-    assert digest(w["out"] / "mask.zarr") == digest(w["out"] / "mask-one.zarr")
+    assert tree_digest(w["out"] / "depth.zarr") == tree_digest(w["out"] / "depth-one.zarr")
+    assert tree_digest(w["out"] / "mask.zarr") == tree_digest(w["out"] / "mask-one.zarr")
 
 
 def test_a_worker_lost_while_shipping_is_replaced(
@@ -117,7 +108,7 @@ def test_a_worker_lost_while_shipping_is_replaced(
     cfg = depth_stage(params(w["models"], frames_from="driver", actors=1))
     build_depth(cfg, w["data"] / "s.zarr", w["out"] / "depth-killed.zarr")
     assert (tmp_path / "killed-1").exists()  # the fault did happen, on the worker node
-    assert digest(w["out"] / "depth-killed.zarr") == digest(w["out"] / "depth-one.zarr")
+    assert tree_digest(w["out"] / "depth-killed.zarr") == tree_digest(w["out"] / "depth-one.zarr")
 
 
 def test_auto_reads_the_store_where_every_node_can(
@@ -136,4 +127,6 @@ def test_auto_reads_the_store_where_every_node_can(
     with RayExecutor(cfg.ray) as ex:
         assert ex.plan is not None and ex._frames_from(task, ex.plan) == "store"
     build_depth(cfg, world["data"] / "s.zarr", world["out"] / "depth-shared.zarr")
-    assert digest(world["out"] / "depth-shared.zarr") == digest(world["out"] / "depth-one.zarr")
+    assert tree_digest(world["out"] / "depth-shared.zarr") == tree_digest(
+        world["out"] / "depth-one.zarr"
+    )

@@ -29,6 +29,7 @@ from pipeline.store.cache import FeatureCache
 from tests.conftest import hdf5_source
 from tests.dvc_repo import dvc, run
 from tests.ray_cluster import free_port
+from tests.trees import tree_digest
 
 CAM = "robot0_eye_in_hand_image"
 KEYS = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing"}
@@ -187,7 +188,9 @@ def test_push_pull_share_entries_and_refuse_damage(
     assert _files(project / "cache-b") == a
     assert _build(project, "cache-b", "b") == (3, 3)
     for kind in ("depth", "mask"):
-        assert _digest(project / f"out/b-{kind}.zarr") == _digest(project / f"out/a-{kind}.zarr")
+        assert tree_digest(project / f"out/b-{kind}.zarr") == tree_digest(
+            project / f"out/a-{kind}.zarr"
+        )
     rc, out, _ = run_cli("cache", "pull")
     assert rc == 0 and out.startswith("0 entries pulled") and "6 already there" in out
 
@@ -212,14 +215,6 @@ def test_push_pull_share_entries_and_refuse_damage(
     assert not list((project / "cache-c" / "tmp").iterdir())  # nothing half-fetched left
     if bucket_root is not None:  # DVC's own objects stay where they are: cache/ is apart
         assert sorted(p.name for p in bucket_root.iterdir()) == ["cache"]
-
-
-def _digest(path: Path) -> str:
-    h = hashlib.sha256()
-    for f in sorted(path.rglob("*")):
-        if f.is_file():
-            h.update(str(f.relative_to(path)).encode() + f.read_bytes())
-    return h.hexdigest()
 
 
 def test_prune_keeps_what_the_stages_name(

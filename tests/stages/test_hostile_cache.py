@@ -23,6 +23,7 @@ import yaml
 
 from tests.fuzz import Pool, Tally, cli_job, cut, flip, verdict
 from tests.stages.test_cache import imported
+from tests.trees import tree_bytes
 
 pytestmark = pytest.mark.slow  # a model run per variant
 
@@ -126,22 +127,17 @@ def test_damaged_cache_entries(tmp_path: Path, tiny: Path, fuzz_pool: Pool) -> N
     outs = [tmp_path / "out" / f"{name}.zarr" for name, _ in variants]
     outs[0].parent.mkdir()
     results = fuzz_pool.map([depth(out, c) for out, (_, c) in zip(outs, variants, strict=True)])
-    want = _files(tmp_path / "cold.zarr")
+    want = tree_bytes(tmp_path / "cold.zarr")
     tally = Tally("feature cache entries")
     said = 0
     for (name, _), out, result in zip(variants, outs, results, strict=True):
         kind = verdict(result, out)
         tally.add(name, kind, result)
         if kind == "imported":
-            if _files(out) != want:
+            if tree_bytes(out) != want:
                 tally.not_exact(name, "the store differs from the cold run's")
             said += result["stderr"].count("is damaged")
     tally.record()
     assert not tally.failures, "\n".join(tally.failures)
     assert tally.counts["inputs tried"] >= 40
     assert said >= len(EDITS) - 2  # the swaps damage two entries, each said once
-
-
-def _files(store: Path) -> dict[str, bytes]:
-    found = sorted(p for p in store.rglob("*") if p.is_file())
-    return {p.relative_to(store).as_posix(): p.read_bytes() for p in found}

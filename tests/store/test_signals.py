@@ -25,6 +25,7 @@ import pytest
 from pipeline.samples.hdf5 import write_sample_hdf5
 from pipeline.store import Store
 from pipeline.store.locks import lock_path
+from tests.trees import tree_bytes
 
 S2 = [sys.executable, "-m", "pipeline.cli"]
 
@@ -46,10 +47,6 @@ def undisturbed(big_h5: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def _env(tmp: Path) -> dict[str, str]:
     return {**os.environ, "S2_CACHE_DIR": str(tmp / "cache"), "TQDM_DISABLE": "1"}
-
-
-def _files(store: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(store)): p.read_bytes() for p in store.rglob("*") if p.is_file()}
 
 
 def _wait(what: Callable[[], bool], proc: subprocess.Popen[bytes], timeout: float = 60) -> bool:
@@ -121,7 +118,7 @@ def test_signals_at_every_moment_leave_nothing_and_a_rerun_is_identical(
         results = list(pool.map(lambda c: _interrupt(c, big_h5, tmp_path), cases))
     ran = [r for r in results if not r.get("skipped")]
     assert len(ran) >= len(cases) - 2, results  # a moment can pass before it is seen, rarely
-    want = _files(undisturbed)
+    want = tree_bytes(undisturbed)
     for r in ran:
         moment, sig = r["case"]  # type: ignore[misc]
         out: Path = r["out"]  # type: ignore[assignment]
@@ -141,7 +138,7 @@ def test_signals_at_every_moment_leave_nothing_and_a_rerun_is_identical(
             [*S2, "import", "hdf5", big_h5, out], capture_output=True, env=_env(out.parent)
         )
         assert rerun.returncode == 0, rerun.stderr
-        assert _files(out) == want, f"{moment} {sig.name}: rerun differs"
+        assert tree_bytes(out) == want, f"{moment} {sig.name}: rerun differs"
         assert sorted(p.name for p in out.parent.iterdir() if p.name != "cache") == ["out.zarr"]
 
 
@@ -157,7 +154,7 @@ def test_two_writers_on_one_output(big_h5: Path, undisturbed: Path, tmp_path: Pa
     err = second.stderr.decode().strip().splitlines()
     assert second.returncode == 2 and first.returncode == 0
     assert f"another s2 process is writing it (pid {first.pid} on host " in err[-1]
-    assert _files(out) == _files(undisturbed)
+    assert tree_bytes(out) == tree_bytes(undisturbed)
     assert sorted(p.name for p in tmp_path.iterdir() if p.name != "cache") == ["out.zarr"]
 
 
