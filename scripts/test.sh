@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Lint, type-check and run the test suite. Creates and uses .venv at the repository root.
 #   scripts/test.sh            everything (what CI runs), building .venv-robosuite first
-#   scripts/test.sh --fast     lint, types and the tests that need no Ray cluster, no dvc repro
-#                              and no training (under 2 minutes on 2 cores): while you work
+#   scripts/test.sh --fast     lint, types and the tests that need no Ray cluster, no dvc repro,
+#                              no training and at most a second each (about 3 minutes on 2 quiet
+#                              cores with mypy's cache warm): while you work
 # Other arguments go to pytest (e.g. scripts/test.sh --fast tests/store -x).
 set -euo pipefail
 cd "$(dirname "$0")/.."

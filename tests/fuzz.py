@@ -36,6 +36,10 @@ TOTALS: dict[str, Counter[str]] = {}
 FAILURES: list[str] = []
 SHOW = bool(os.environ.get("S2_FUZZ_SHOW"))
 JOB_TIMEOUT = 60.0  # seconds: a tiny input imports in well under one
+# A command that does real work (a Ray stage on tiny models: start a session and an actor,
+# load the models) took 10 s on 2 quiet cores and 270 s at a load of 12 (the suite beside two
+# busy processes): only past this bound is it a hang.
+WORK_TIMEOUT = 600.0
 # One tqdm progress bar, as drawn on stderr: "desc:  40%|####  | 6/15 [00:00<00:00, ...]".
 PROGRESS = re.compile(r"[^\r\n]*?: +(\d+%\|[^|]*\| *)?[\d.]+\w?(/[\d.?]+\w?)?(\w+)? \[[^\]]*\] *")
 

@@ -96,6 +96,7 @@ def _detection_variants(rng: np.random.Generator, det: dict[str, np.ndarray]) ->
     return out
 
 
+@pytest.mark.slow
 def test_hostile_detections(tmp_path: Path, fuzz_pool: Pool) -> None:
     root = tmp_path / "src"
     root.mkdir()

@@ -33,11 +33,13 @@ def _code(dvc_file: str = "dvc.yaml") -> dict[str, set[str]]:
     return {s.name: set(s.code) for s in stage_deps.stages_of(dvc_file, doc)}
 
 
+@pytest.mark.slow
 def test_dvc_yaml_code_deps_are_the_import_closure() -> None:
     problems = stage_deps.run(write=False)
     assert not problems, "\n".join([*problems, "fix: python scripts/stage_deps.py --write"])
 
 
+@pytest.mark.slow
 def test_closure_follows_lazy_imports_packages_and_the_codec_package() -> None:
     code = _code()
     # run_stage imports pipeline.sources inside a function; that package picks its importer

@@ -53,6 +53,7 @@ def _expected(vector_store: Store, cams: list[str], channels: list[str]) -> set[
     return names
 
 
+@pytest.mark.slow
 def test_dataset_episode(stores: Path, run_cli: Run) -> None:
     out = stores / "ds.rrd"
     rc, stdout, err = run_cli("view", stores / "ds.zarr", "--episode", 1, "--save", out)
@@ -110,6 +111,7 @@ def test_mask_and_imported_stores(stores: Path, run_cli: Run) -> None:
     assert bytes(got[f"/{cams[1]}/rgb"]["Image:buffer"][8][0]) == frames[8].tobytes()
 
 
+@pytest.mark.slow
 def test_force_replaces_only_a_recording(stores: Path, run_cli: Run) -> None:
     out = stores / "f.rrd"
     assert run_cli("view", stores / "depth.zarr", "--save", out)[0] == 0
@@ -201,6 +203,7 @@ def test_viewer_that_does_not_start_is_one_line(
     assert err.count("\n") == 1
 
 
+@pytest.mark.slow
 def test_detections_shown_are_the_drawable_ones(stores: Path, run_cli: Run) -> None:
     """A count past K shows the K stored; a box with a NaN corner is left out, its label too."""
     import shutil

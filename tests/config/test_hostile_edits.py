@@ -149,6 +149,7 @@ def camera_repo(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
+@pytest.mark.slow
 def test_variant_add_refuses_cameras_its_source_has_not(camera_repo: Path, fuzz_pool: Pool):
     file = camera_repo / "params.yaml"
     before = file.read_bytes()

@@ -95,6 +95,7 @@ def alarm() -> Any:
     signal.signal(signal.SIGALRM, previous)
 
 
+@pytest.mark.slow
 def test_hostile_params_files(tmp_path: Path, alarm: Any) -> None:
     original = (REPO / "params.yaml").read_bytes()
     base = yaml.safe_load(original)
@@ -151,6 +152,7 @@ def test_hostile_params_files(tmp_path: Path, alarm: Any) -> None:
         ("bad_utf8", "line 2: byte 0xe9 is not UTF-8 text"),
     ],
 )
+@pytest.mark.slow
 def test_attacks_are_named(tmp_path: Path, name: str, message: str, alarm: Any) -> None:
     path = tmp_path / "params.yaml"
     path.write_bytes(ATTACKS[name].encode("latin-1" if name == "bad_utf8" else "utf-8"))
@@ -180,6 +182,7 @@ def _can_mount_tmpfs() -> bool:
 
 
 @pytest.mark.skipif(not _can_mount_tmpfs(), reason="cannot mount a read-only tmpfs (unshare -rm)")
+@pytest.mark.slow
 def test_stage_into_a_read_only_folder_is_one_line(sample_h5: Path, tmp_path: Path) -> None:
     repo = tmp_path / "repo"
     (repo / "data" / "raw").mkdir(parents=True)

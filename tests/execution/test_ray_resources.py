@@ -26,7 +26,7 @@ from pipeline.execution.resources import AUTO_LIMIT
 from pipeline.samples.hdf5 import write_sample_hdf5
 from pipeline.sources.hdf5 import import_hdf5
 from tests.conftest import hdf5_source
-from tests.fuzz import Pool, Tally, call_job, cli_job, verdict
+from tests.fuzz import WORK_TIMEOUT, Pool, Tally, call_job, cli_job, verdict
 from tests.ray_cluster import RayCluster
 
 pytestmark = pytest.mark.slow  # a Ray cluster
@@ -220,7 +220,7 @@ def test_s2_depth_refuses_before_writing(
         "fits": {"cpus_per_actor": 1, "actors": 2},
     }
     jobs = {n: _depth(tmp_path, n, r, imported, tiny) for n, r in runs.items()}
-    results = commands.map([job for job, _ in jobs.values()], timeout=240)
+    results = commands.map([job for job, _ in jobs.values()], timeout=WORK_TIMEOUT)
     tally = Tally("ray")
     for (name, (_, out)), result in zip(jobs.items(), results, strict=True):
         kind = verdict(result, out)
@@ -243,7 +243,7 @@ def test_busy_cluster_start_is_bounded(
     try:
         assert held["value"]["free"].get("CPU", 0) == 0, held
         job, out = _depth(tmp_path, "busy", {"start_timeout_s": 5}, imported, tiny)
-        result = commands.map([job], timeout=120)[0]
+        result = commands.map([job], timeout=WORK_TIMEOUT)[0]
     finally:
         checks.map([call_job("ray_hold", 0)])
     kind = verdict(result, out)
@@ -251,7 +251,7 @@ def test_busy_cluster_start_is_bounded(
     tally.add("busy cluster", kind, result)
     tally.record()
     assert kind == "refused", result
-    assert result["seconds"] < 60
+    assert result["seconds"] < 300  # the 5 s bound ended the wait, not the default 600 s
     line = result["stderr"].strip().splitlines()[-1]
     assert "1 actor (1 CPU each) did not start and load the model within 5 s" in line
     assert "(ray.start_timeout_s); the cluster has [0 CPUs, 0 GPUs," in line
@@ -284,7 +284,7 @@ def test_autoscaler_node_types(
         job, out = _depth(
             tmp_path, "scale", {"num_gpus_per_actor": 1, "start_timeout_s": 4}, imported, tiny
         )
-        run = commands.map([job], timeout=120)[0]
+        run = commands.map([job], timeout=WORK_TIMEOUT)[0]
     finally:
         checks.map([call_job("ray_autoscaler", None)])
     got = {n: r["value"] for n, r in zip(sections, results, strict=True)}

@@ -53,6 +53,7 @@ def test_exports_section_is_validated() -> None:
     assert list(FORMATS) == ["diffusion-policy", "robomimic", "lerobot"]
 
 
+@pytest.mark.slow
 def test_stage_script_writes_the_export(gt_dataset: Path, tmp_path: Path, run_cli: Any) -> None:
     data = _params(
         v_rm={"variant": "v", "to": "robomimic"},

@@ -27,6 +27,7 @@ def _expected(ds_path: Path) -> tuple[Store, Store, list[str]]:
     return ds, imported, [str(c) for c in ds.attrs["cameras"]]
 
 
+@pytest.mark.slow
 def test_diffusion_policy_round_trip_through_replay_buffer(
     gt_dataset: Path, tmp_path: Path
 ) -> None:
@@ -76,6 +77,7 @@ def _specs(cams: list[str], lowdim: list[str]) -> list[str]:
     return specs + [f"{k}:low_dim" for k in lowdim if k != "action"]
 
 
+@pytest.mark.slow
 def test_robomimic_round_trip_through_sequence_dataset(gt_dataset: Path, tmp_path: Path) -> None:
     out = tmp_path / "rm.hdf5"
     export("robomimic", gt_dataset, out)
@@ -153,6 +155,7 @@ def test_refusals_are_one_line_and_write_nothing(
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([*before, foreign.name])
 
 
+@pytest.mark.slow
 def test_missing_imported_store_is_refused_unless_no_rgb(
     gt_dataset: Path, tmp_path: Path, run_cli
 ) -> None:

@@ -84,6 +84,7 @@ def _psnr(a: np.ndarray, b: np.ndarray) -> float:
     return 10 * np.log10(255**2 / mse)
 
 
+@pytest.mark.slow
 def test_files_follow_the_v3_layout(exported: tuple[Path, Path]) -> None:
     dataset, out = exported
     ds = Store(dataset)
@@ -215,6 +216,7 @@ def _s2(*argv: str | Path) -> subprocess.CompletedProcess[str]:
     return subprocess.run(cmd, capture_output=True, text=True, timeout=120)
 
 
+@pytest.mark.slow
 def test_refusals_are_one_line(exported: tuple[Path, Path], tmp_path: Path) -> None:
     dataset, out = exported
     r = _s2("export", dataset, "--to", "lerobot", tmp_path / "x")

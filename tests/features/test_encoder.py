@@ -49,6 +49,7 @@ def test_z_is_two_channels_in_unit_range(enc: SpatialSemanticEncoder, frames: np
     assert enc(frames[0], PROMPT).shape == (1, 2, 40, 56)  # one (H, W, 3) frame
 
 
+@pytest.mark.slow
 def test_results_agree_across_batch_sizes(tiny: Path, frames: np.ndarray) -> None:
     """A frame batched with other frames may differ in the last bits (torch's kernels block by
     batch shape): within the stated tolerance (tests/agreement.py), not bit for bit."""
@@ -260,6 +261,7 @@ def test_cli_features_on_a_store(
     assert main([*argv, "--models-dir", str(tiny), "--camera", "nope"]) == 2
 
 
+@pytest.mark.slow
 def test_cli_features_degenerate_inputs(tiny: Path, tmp_path: Path, run_cli) -> None:
     """Odd frames and odd options: one line each, checked before any model runs where they can
     be; a single frame works."""

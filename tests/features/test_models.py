@@ -254,6 +254,7 @@ def test_sam2_matches_transformers_processor_where_torchvision_exists(
     assert torch.equal(got > 0, ref)
 
 
+@pytest.mark.slow
 def test_input_sizes_are_the_saved_configs(
     models: ModelsConfig, frames: np.ndarray, tmp_path: Path
 ) -> None:

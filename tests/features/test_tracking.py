@@ -57,6 +57,7 @@ def same(a: MaskResult, b: MaskResult) -> None:
 @pytest.mark.parametrize(
     ("every", "want"), [(1, list(range(13))), (4, [0, 4, 8, 12]), (10, [0, 10])]
 )
+@pytest.mark.slow
 def test_the_detector_runs_on_the_first_frame_and_every_n(
     tiny: Path,
     frames: np.ndarray,
@@ -83,6 +84,7 @@ def test_the_detector_runs_on_the_first_frame_and_every_n(
     assert result.masks.counts[want].tolist() == [3] * len(want)  # box threshold 0: K boxes
 
 
+@pytest.mark.slow
 def test_the_layout_is_frame_modes(tiny: Path, frames: np.ndarray, one_torch_thread: None) -> None:
     result = track(encoder(tiny, redetect_every=5, per_class=True), frames, PROMPT)
     tracked = result.masks
@@ -102,6 +104,7 @@ def test_the_layout_is_frame_modes(tiny: Path, frames: np.ndarray, one_torch_thr
     assert tracked.mask.min() >= 0 and tracked.mask.max() <= 1 and tracked.mask.any()
 
 
+@pytest.mark.slow
 def test_tracking_is_deterministic_and_chunks_do_not_matter(
     tiny: Path, frames: np.ndarray, one_torch_thread: None
 ) -> None:

@@ -53,6 +53,7 @@ def test_deterministic_per_seed_and_instance_changes_only_pixels() -> None:
 
 
 @pytest.mark.parametrize("name", list(INSTANCES))
+@pytest.mark.slow
 def test_scripted_expert_succeeds_on_every_instance(name: str) -> None:
     """The expert reads the state; rendering (done here too, small) must not change it."""
     wins, lengths = 0, []

@@ -17,6 +17,7 @@ from pipeline.store import Store
 from tests.sources.bag_helpers import cfg
 
 
+@pytest.mark.slow
 def test_sample_bags_import_like_the_scene(tmp_path):
     paths = bag_sample.write_sample_bags(tmp_path / "raw", "cereal", episodes=3, seed=4)
     assert [p.name for p in paths] == ["episode_0.bag", "episode_1", "episode_2"]

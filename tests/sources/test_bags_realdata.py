@@ -25,6 +25,7 @@ def _real(*parts: str) -> Path:
 
 
 @needs_realdata
+@pytest.mark.slow
 def test_real_rerun_mcap_rgb8_and_jpeg(tmp_path):
     bag = _real("ros2_mcap", "rerun_rosbag2_2025_09_10-13_03_56_0.mcap")
     topics = ("/image", "/compressed_image", "/joint_state")
@@ -136,6 +137,7 @@ def test_real_kuka_joint_states_and_compressed_chunks(tmp_path):
 
 
 @needs_realdata
+@pytest.mark.slow
 def test_real_custom_types_talker_bare_db3_and_idl(tmp_path):
     for storage in ("ros2_sqlite3", "ros2_mcap"):
         path = _real(storage, "rosbag2_cdr_test")

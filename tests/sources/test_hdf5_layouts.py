@@ -139,6 +139,7 @@ def test_cli_import_inspect_and_errors(sample_h5: Path, tmp_path: Path, run_cli)
 
 
 @needs_realdata
+@pytest.mark.slow
 def test_cli_exit_status_without_traceback(tmp_path: Path) -> None:
     src = REALDATA / "hdf5" / "robosuite_v1.4_Lift_demo.hdf5"
 

@@ -79,6 +79,7 @@ def _arrays(path: Path) -> dict[str, np.ndarray]:
     return {k: np.asarray(group[f"data/{k}"][...]) for k in group["data"].array_keys()}
 
 
+@pytest.mark.slow
 def test_joint_names_that_cannot_order_values(tmp_path: Path, fuzz_pool: Pool) -> None:
     recs = episode(seconds=1.0, cam_hz=10, joint_hz=40, cmd_hz=20).recs
     variants: list[tuple[str, Path, list[str], str]] = []  # name, bag, options, verdict wanted

@@ -257,6 +257,7 @@ def _edited(base: Path, dest: Path, name: str, edit: Edit) -> Path:
 
 
 @pytest.mark.parametrize("compression", [None, "gzip"])
+@pytest.mark.slow
 def test_damaged_hdf5_files(tmp_path: Path, fuzz_pool: Pool, compression: str | None) -> None:
     base = _base(tmp_path / "base.hdf5", compression=compression)
     rng = np.random.default_rng(11 if compression else 12)

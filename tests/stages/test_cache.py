@@ -127,6 +127,7 @@ def test_import_records_the_digest_of_each_episodes_frames(tmp_path: Path) -> No
 
 
 @pytest.mark.parametrize("stage", ["depth", "segment"])
+@pytest.mark.slow
 def test_a_stage_killed_mid_way_resumes_and_equals_a_cold_run(
     stage: str, tiny: Path, tmp_path: Path
 ) -> None:
@@ -163,6 +164,7 @@ def test_a_stage_killed_mid_way_resumes_and_equals_a_cold_run(
 
 
 @pytest.mark.parametrize("stage", ["depth", "segment"])
+@pytest.mark.slow
 def test_a_grown_source_computes_only_its_new_episodes(
     stage: str, tiny: Path, tmp_path: Path
 ) -> None:
@@ -178,6 +180,7 @@ def test_a_grown_source_computes_only_its_new_episodes(
         assert segment_pending(segment_stage(p, "v"), grown) == (0, 7)
 
 
+@pytest.mark.slow
 def test_what_changes_a_result_misses_and_what_does_not_hits(tiny: Path, tmp_path: Path) -> None:
     src = imported(tmp_path, "src", [0, 1, 2])
     cache = tmp_path / "cache"
@@ -307,6 +310,7 @@ def _project(root: Path, tiny: Path, seeds: list[int]) -> Path:
     return repo
 
 
+@pytest.mark.slow
 def test_variant_list_says_what_each_model_stage_would_compute(
     tiny: Path, tmp_path: Path, run_cli: Any
 ) -> None:

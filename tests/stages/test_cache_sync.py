@@ -149,6 +149,7 @@ def imported(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.mark.parametrize("where", ["local", pytest.param("s3", marks=pytest.mark.slow)])
+@pytest.mark.slow
 def test_push_pull_share_entries_and_refuse_damage(
     where: str,
     tmp_path: Path,
@@ -217,6 +218,7 @@ def test_push_pull_share_entries_and_refuse_damage(
         assert sorted(p.name for p in bucket_root.iterdir()) == ["cache"]
 
 
+@pytest.mark.slow
 def test_prune_keeps_what_the_stages_name(
     tmp_path: Path, tiny: Path, imported: Path, run_cli, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -236,6 +238,7 @@ def test_prune_keeps_what_the_stages_name(
     assert len(_files(project / "cache-a")) == 12
 
 
+@pytest.mark.slow
 def test_without_a_remote_or_a_built_store_is_one_line(
     tmp_path: Path, tiny: Path, imported: Path, run_cli, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -253,6 +256,7 @@ def test_without_a_remote_or_a_built_store_is_one_line(
     assert rc == 2 and err.count("\n") == 1 and "is not built" in err and "depth@rice" in err
 
 
+@pytest.mark.slow
 def test_a_damaged_local_entry_is_not_pushed(
     tmp_path: Path,
     tiny: Path,

@@ -73,6 +73,7 @@ def gt_stores(imported: Path) -> dict[str, Path]:
     }
 
 
+@pytest.mark.slow
 def test_mask_is_the_prompt_classes_pixels_with_a_box_each(
     imported: Path, gt_stores: dict[str, Path]
 ) -> None:
@@ -123,6 +124,7 @@ def _layout(store: Store) -> dict[str, tuple[tuple[int, ...], str]]:
     }
 
 
+@pytest.mark.slow
 def test_same_layout_as_the_model_stores_and_never_passes_for_them(
     imported: Path, gt_stores: dict[str, Path], tiny: Path
 ) -> None:
@@ -220,6 +222,7 @@ def test_robosuite_style_file_instance_segmentation(tmp_path: Path) -> None:
     np.testing.assert_array_equal(disparity(np.array([0.0, np.inf, np.nan, 2.0])), [0, 0, 0, 0.5])
 
 
+@pytest.mark.slow
 def test_refusals_name_the_fix(imported: Path, tmp_path: Path) -> None:
     params = _params(None, "ground_truth")
     cereal = parse_params(

@@ -11,6 +11,7 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from pipeline.config import AssembleStage, CacheConfig, assemble_stage
 from pipeline.execution import WorkItem, plan_items
@@ -19,6 +20,8 @@ from pipeline.stages.assemble import build_dataset
 from pipeline.store import Store
 from tests.conftest import hdf5_source, random_demo, write_robomimic
 from tests.stages.test_cache import CAM, assert_same_store, files, params, run
+
+pytestmark = pytest.mark.slow  # a thousand-episode store and packed work items: 50 s on 2 cores
 
 # Lengths 1..7 with batch 2: whole short episodes packed, odd tails, and (at 2 frames per
 # task) episodes cut into items of one batch.

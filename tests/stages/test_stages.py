@@ -78,6 +78,7 @@ def built(imported: Path, tiny: Path) -> dict[str, Path]:
     return {"depth": root / "depth.zarr", "mask": root / "mask.zarr", "dataset": root / "ds.zarr"}
 
 
+@pytest.mark.slow
 def test_depth_store_holds_the_encoders_depth(imported: Path, built: dict[str, Path], tiny: Path):
     src, depth = Store(imported), Store(built["depth"], "depth")
     assert depth.attrs["cameras"] == [CAM, "robot0_agentview_left_image"]
@@ -92,6 +93,7 @@ def test_depth_store_holds_the_encoders_depth(imported: Path, built: dict[str, P
     assert depth.attrs["inputs"]["imported"]["source_sha256"] == src.attrs["source"]["sha256"]
 
 
+@pytest.mark.slow
 def test_per_episode_depth_is_normalised_over_each_episode(
     imported: Path, tiny: Path, tmp_path: Path
 ) -> None:
@@ -128,6 +130,7 @@ def test_mask_store_holds_fused_masks_and_detections(
     assert mask.attrs["params"]["segment"]["box_threshold"] == 0.35
 
 
+@pytest.mark.slow
 def test_model_stores_do_not_depend_on_how_episodes_are_cut_into_tasks(
     tmp_path: Path, tiny: Path
 ) -> None:
@@ -189,6 +192,7 @@ def test_dataset_is_self_contained(imported: Path, built: dict[str, Path]) -> No
     assert ds.attrs["channels"] == ["mask", "depth"]
 
 
+@pytest.mark.slow
 def test_assemble_refuses_stores_of_another_recording(
     imported: Path, built: dict[str, Path], tmp_path: Path, tiny: Path
 ) -> None:
@@ -218,6 +222,7 @@ def test_assemble_refuses_stores_of_another_recording(
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.slow
 def test_a_prompt_that_finds_nothing_gives_zero_masks_and_a_count(
     imported: Path, tiny: Path, tmp_path: Path, run_cli
 ) -> None:
@@ -347,6 +352,7 @@ def test_preview_png_and_mp4(built: dict[str, Path], tmp_path: Path, run_cli) ->
     assert sorted(p.name for p in tmp_path.iterdir()) == ["e.mp4", "p.png"]
 
 
+@pytest.mark.slow
 def test_build_commands_match_the_library(
     imported: Path, built: dict[str, Path], tiny: Path, tmp_path: Path, run_cli
 ) -> None:

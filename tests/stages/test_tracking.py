@@ -87,6 +87,7 @@ def layout(path: Path) -> dict[str, object]:
     return {"arrays": arrays, "attrs": sorted(store.attrs), "storage": store.attrs["storage"]}
 
 
+@pytest.mark.slow
 def test_a_track_store_has_the_frame_stores_layout(stores: dict[str, Path]) -> None:
     assert layout(stores["track"]) == layout(stores["frame"])
     frame, track = Store(stores["frame"], "mask"), Store(stores["track"], "mask")
@@ -97,6 +98,7 @@ def test_a_track_store_has_the_frame_stores_layout(stores: dict[str, Path]) -> N
     assert set(track.attrs["frames_without_detection"]) == {CAM}
 
 
+@pytest.mark.slow
 def test_track_mode_follows_each_episode_whole(
     imported: Path, tiny: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -122,6 +124,7 @@ def test_track_mode_follows_each_episode_whole(
             np.testing.assert_array_equal(got.read(keys[name])[sl], want, err_msg=name)
 
 
+@pytest.mark.slow
 def test_the_cache_key_names_the_mode_and_the_cadence(
     imported: Path, tiny: Path, tmp_path: Path
 ) -> None:

@@ -187,6 +187,7 @@ def test_auto_decides_mid_episode_and_replays_exactly(
 
 
 @needs_realdata
+@pytest.mark.slow
 def test_inspect_shows_the_choice(tmp_path: Path, real: dict[str, list[np.ndarray]]) -> None:
     _write(tmp_path / "s.zarr", real, StorageConfig())
     out = subprocess.run(

@@ -97,6 +97,7 @@ def test_writer_bytes_are_what_zarr_itself_writes(tmp_path: Path, frames: list[n
         assert codec.encode_frames(chunk) == codec.encode_frames(chunk.copy())  # deterministic
 
 
+@pytest.mark.slow
 def test_stores_open_with_plain_zarr_without_s2_pipeline(
     tmp_path: Path, frames: list[np.ndarray]
 ) -> None:
@@ -258,6 +259,7 @@ def test_write_parts_many_buffers(tmp_path: Path) -> None:
     assert (tmp_path / "f").read_bytes() == b"".join(parts)
 
 
+@pytest.mark.slow
 def test_lossless_jpegxl_is_lossless_where_libjxls_fast_path_is_not() -> None:
     """libjxl's lossless effort 1 changes a pixel of some frames (found with imagecodecs
     2026.3.6 on small noisy frames): the codec checks and encodes those again."""

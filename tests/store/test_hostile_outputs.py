@@ -235,6 +235,7 @@ def _pages(folder: Path) -> int:
 
 
 @pytest.mark.skipif(not _can_mount_tmpfs(), reason="cannot mount a small tmpfs (unshare -rm)")
+@pytest.mark.slow
 def test_a_disk_full_at_the_last_few_kb(made: dict[str, Path], tmp_path: Path) -> None:
     writers: dict[str, Callable[[Path], list[str | Path]]] = {
         "import": lambda out: ["import", "hdf5", made["hdf5"], out / "o.zarr"],

@@ -130,6 +130,7 @@ def _damage(path: Path, kind: str, tail: int, rng: np.random.Generator) -> None:
         path.write_bytes(flip(body, rng) + data[len(body) :])
 
 
+@pytest.mark.slow
 def test_damaged_shards_read_by_commands(
     stores: dict[str, Path], tiny: Path, tmp_path: Path, fuzz_pool: Pool
 ) -> None:
@@ -272,6 +273,7 @@ def _attribute_variants(
     return out
 
 
+@pytest.mark.slow
 def test_store_attributes_of_the_wrong_type(
     stores: dict[str, Path], tmp_path: Path, fuzz_pool: Pool
 ) -> None:

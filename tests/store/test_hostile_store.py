@@ -134,6 +134,7 @@ def _files(store: Path, kind: str) -> list[Path]:
 
 
 @pytest.mark.parametrize("part", ["shards", "metadata"])
+@pytest.mark.slow
 def test_damaged_stores(tmp_path: Path, fuzz_pool: Pool, part: str) -> None:
     base = _store(tmp_path)
     rng = np.random.default_rng(31 if part == "shards" else 32)

@@ -73,6 +73,7 @@ def test_an_input_is_never_an_output(sample_h5: Path, tmp_path: Path, run_cli) -
         StoreWriter(tmp_path / "s.zarr", "depth", inputs=[tmp_path / "s.zarr"])
 
 
+@pytest.mark.slow
 def test_force_replaces_only_what_s2_wrote(sample_h5: Path, tmp_path: Path, run_cli) -> None:
     out = tmp_path / "out.zarr"
     mine = tmp_path / "mine"

@@ -142,6 +142,7 @@ def test_signals_at_every_moment_leave_nothing_and_a_rerun_is_identical(
         assert sorted(p.name for p in out.parent.iterdir() if p.name != "cache") == ["out.zarr"]
 
 
+@pytest.mark.slow
 def test_two_writers_on_one_output(big_h5: Path, undisturbed: Path, tmp_path: Path) -> None:
     out = tmp_path / "out.zarr"
     first = _stopped_at("writing", big_h5, out)
@@ -158,6 +159,7 @@ def test_two_writers_on_one_output(big_h5: Path, undisturbed: Path, tmp_path: Pa
     assert sorted(p.name for p in tmp_path.iterdir() if p.name != "cache") == ["out.zarr"]
 
 
+@pytest.mark.slow
 def test_force_under_a_reader(big_h5: Path, undisturbed: Path, tmp_path: Path) -> None:
     out = tmp_path / "out.zarr"
     shutil.copytree(undisturbed, out)
@@ -174,6 +176,7 @@ def test_force_under_a_reader(big_h5: Path, undisturbed: Path, tmp_path: Path) -
     assert Store(out).episode(0, ["action"])["action"].shape == first.shape
 
 
+@pytest.mark.slow
 def test_the_hashing_child_dies_with_its_parent(tmp_path: Path) -> None:
     fifo = tmp_path / "never-ending"
     os.mkfifo(fifo)  # opening it blocks: the child hashes forever
@@ -233,6 +236,7 @@ def _can_mount_tmpfs() -> bool:
 
 @pytest.mark.skipif(not _can_mount_tmpfs(), reason="cannot mount a small tmpfs (unshare -rm)")
 @pytest.mark.parametrize("size", ["0", "8k", "300k"])
+@pytest.mark.slow
 def test_a_full_disk_leaves_nothing(big_h5: Path, tmp_path: Path, size: str) -> None:
     """A real full disk: a tmpfs of a few kB mounted in a private mount namespace."""
     disk = tmp_path / "disk"

@@ -55,6 +55,7 @@ def test_windows_and_padding_match_a_hand_computed_reference() -> None:
     ]
 
 
+@pytest.mark.slow
 def test_batch_holds_the_stores_rows(stores: Stores) -> None:
     cfg = ExperimentConfig(variant="rice", horizon=8, n_obs_steps=2, n_action_steps=4)
     data = load_experiment(cfg, dataset=stores.dataset("rice"))
